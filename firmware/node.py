@@ -1,0 +1,126 @@
+"""What every firmware node shares: interrupt-like frame intake, counted rejects, periodic transmits.
+
+A node is state set up once, `on_frame(msg)` (the CAN receive interrupt: decode and store, no
+work) and `tick(now)` (the main-loop body). It owns no threads; a scheduler calls `poll(now)`
+to drain its bus and then `tick(now)`, under a simulated or a real clock alike.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from typing import Callable
+
+import can
+
+from bus.codec import FrameError, protocol
+
+log = logging.getLogger(__name__)
+
+
+class Periodic:
+    """One row of a periodic transmit table: call `send(now)` every `period_s`."""
+
+    __slots__ = ("name", "period_s", "send", "next_s")
+
+    def __init__(self, name: str, period_s: float, send: Callable[[float], None], phase_s: float = 0.0):
+        self.name = name
+        self.period_s = period_s
+        self.send = send
+        self.next_s = phase_s
+
+    def service(self, now: float) -> None:
+        """Send if due; keeps the grid (no drift), skipping missed slots instead of bursting."""
+        if now + 1e-12 >= self.next_s:
+            self.send(now)
+            self.next_s += self.period_s
+            if self.next_s <= now:
+                self.next_s = now + self.period_s
+
+
+class Node:
+    """Base of the motion controller and the motor drivers."""
+
+    #: frame id -> handler(values_tuple, timestamp); filled by subclasses in __init__
+    handlers: dict[int, Callable[[tuple, float], None]]
+
+    def __init__(self, name: str, bus: can.BusABC):
+        self.name = name
+        self.bus = bus
+        self.proto = protocol()
+        self.handlers = {}
+        self.periodic: list[Periodic] = []
+        self.rx_frames = 0
+        self.rx_ignored = 0
+        self.rejected: Counter[str] = Counter()
+        self.tx_frames = 0
+        self.tx_errors = 0
+        self.tx_saturations = 0
+
+    # --- receive side ("interrupt") ---------------------------------------------------------------
+    def poll(self, now: float, limit: int = 256) -> int:
+        """Drain up to `limit` pending frames from the bus into on_frame; returns how many."""
+        n = 0
+        recv = self.bus.recv
+        while n < limit:
+            try:
+                msg = recv(0.0)
+            except (can.CanError, OSError) as exc:  # a broken interface is a counted event
+                self.rejected["bus_error"] += 1
+                log.debug("%s: recv failed: %s", self.name, exc)
+                break
+            if msg is None:
+                break
+            self.on_frame(msg)
+            n += 1
+        return n
+
+    def on_frame(self, msg: can.Message) -> None:
+        """Classify, decode and hand the frame to its handler; bad frames are counted, never raised."""
+        self.rx_frames += 1
+        handler = self.handlers.get(msg.arbitration_id)
+        if handler is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            try:
+                codec, _ = self.proto.decode_message(msg)
+            except FrameError as exc:
+                self.rejected[exc.reason] += 1
+                return
+            self.rx_ignored += 1  # a valid frame for someone else
+            return
+        try:
+            _, values = self.proto.decode_message(msg)
+        except FrameError as exc:
+            self.rejected[exc.reason] += 1
+            return
+        try:
+            handler(values, msg.timestamp)
+        except Exception:  # a handler bug must not stop the node; count and log it
+            self.rejected["handler_error"] += 1
+            log.exception("%s: handler for 0x%03x failed", self.name, msg.arbitration_id)
+
+    # --- transmit side ----------------------------------------------------------------------------
+    def send(self, codec, values, now: float) -> bool:
+        """Encode `values` (signal order) with `codec` and send; failures are counted, not raised."""
+        msg = codec.message_seq(values, timestamp=now)
+        if codec.saturated:
+            self.tx_saturations += 1
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            self.tx_errors += 1
+            log.debug("%s: send 0x%03x failed: %s", self.name, codec.frame_id, exc)
+            return False
+        self.tx_frames += 1
+        return True
+
+    def service_periodic(self, now: float) -> None:
+        for row in self.periodic:
+            row.service(now)
+
+    def tick(self, now: float) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def counters(self) -> dict:
+        """Frame counters for reports and tests."""
+        return {"rx": self.rx_frames, "rx_ignored": self.rx_ignored, "rejected": dict(self.rejected),
+                "tx": self.tx_frames, "tx_errors": self.tx_errors, "tx_saturations": self.tx_saturations}
