@@ -80,10 +80,9 @@ class Node:
         self.rx_frames += 1
         handler = self.handlers.get(msg.arbitration_id)
         if handler is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
-            try:
-                codec, _ = self.proto.decode_message(msg)
-            except FrameError as exc:
-                self.rejected[exc.reason] += 1
+            reason = self.proto.classify(msg)  # same verdict as decode_message, without decoding
+            if reason is not None:
+                self.rejected[reason] += 1
                 return
             self.rx_ignored += 1  # a valid frame for someone else
             return

@@ -1,0 +1,608 @@
+"""The motor driver node: one per wheel, its own CAN node id, a velocity loop around a current stage.
+
+It sees the world only through its python-can bus and its `MotorPort` (power stage, current
+sensor, encoder counter). Everything on the wire is in the *wheel convention* (positive = rolling
+along the wheel's rolling direction); the config's `inverted` flag is applied only at the port.
+
+State machine (values from the DBC VAL_ table of DriverFeedback.state; modelled on the ODrive
+axis states IDLE / CLOSED_LOOP_CONTROL and the CiA 402 power states)::
+
+              ENABLE (or a setpoint with drivers.auto_enable)
+    DISABLED ──────────────────────────────────────────────▶ ENABLED   (velocity loop closed)
+       ▲  ▲ ◀── DISABLE (current off at once) ───────────────┘   │
+       │  └──── watchdog expired: ramp to 0, then disable ◀──────┤  (watchdog bit, not latched)
+       │                                                         │
+       │ CLEAR_ERRORS          over-current, encoder loss,       │
+       └──────────────── FAULT ◀── command out of range, e-stop ─┘  (from any state; latched)
+
+- FAULT is left only by CLEAR_ERRORS (→ DISABLED, every error bit cleared); ENABLE there is
+  refused (counted in `refused_commands`). In FAULT and DISABLED the commanded current is 0.
+- EStop latches FAULT and writes zero current to the port inside the receive handler.
+- The watchdog is fed by every frame addressed to this node: its packed setpoint group frame,
+  its per-wheel setpoint frame, a DriverCommand for its node id or for all nodes. When it
+  expires in ENABLED (watchdog bit set at once) the velocity target ramps from the estimated
+  speed to zero at `watchdog_ramp_rad_s2`: the setpoint's feed-forward is dropped and the
+  ramp's own is applied (wheel + reflected rotor inertia × ramp, like ODrive's
+  `inertia * input_vel_accel`). Once the target is zero and the estimate within two counts per
+  tick of zero (or after STOP_HOLD_MAX_S), the driver disables itself, keeping the watchdog bit
+  until the next ENABLE / CLEAR_ERRORS. Frames arriving during the ramp do not
+  cancel it (only ENABLE does): a link that dropped out once is not trusted mid-stop.
+- `drivers.auto_enable`: a valid setpoint arriving while DISABLED closes the loop. An explicit
+  DISABLE disarms this until the next ENABLE (so DISABLE always wins over a setpoint stream).
+
+Speed estimator: modular differencing of the counter each tick (the 16-bit hardware counter
+extended in software, as a timer in encoder mode is) and a first-order low-pass at
+`speed_filter_hz` (exact discretisation, α = 1 − exp(−2π·f·dt)). Chosen over a PLL because the
+config defines exactly this filter's corner frequency, because its error bound is simple and
+testable (at a constant speed every raw sample is within one count per tick, 2π/(N·dt), of the
+truth, and a first-order filter is a convex average, so the estimate is too), and because it has
+no second state to tune or to wind up when the counter dies. A PLL (ODrive's choice) would give
+a smoother estimate at low speed (below one count per tick this estimate is a train of
+one-count pulses, filtered); it would replace the three estimator lines of tick stage 1.
+
+Faults (bits from the DBC comment of DriverFeedback.error, matched by keyword):
+
+- over-current: |measured current| ≥ OVERCURRENT_FRACTION · current_limit held for
+  `overcurrent_time_s` (a stalled wheel with the loop saturated).
+- encoder loss: no count change for `encoder_loss_time_s` while *driven hard* and *moving by the
+  current sensor's evidence*: |commanded current| ≥ DRIVEN_HARD_FRACTION · limit, and the
+  measured current falls short of the command by more than CURRENT_SHORTFALL_FRACTION (the power
+  stage runs out of voltage against the back-EMF: the rotor is turning, yet the counter says it
+  is not). A stalled rotor draws the full commanded current with a frozen counter, so it trips
+  over-current, not encoder loss; this is the electrical-vs-mechanical evidence idea of ODrive's
+  spin-out detection, with the only electrical signal the port gives (the current sensor).
+- command out of range: |speed setpoint| > max_speed_rad_s (default: the motor's free speed)
+  plus half a wire LSB, or a non-finite speed or torque. The offending setpoint is discarded.
+
+Feedback (DriverFeedback at feedback_rate_hz) and DriverHeartbeat (heartbeat_rate_hz) are sent in
+every state: position = low 24 bits of the wheel-convention count since boot (the codec wraps it),
+speed = the estimate, current = the *measured* winding current in the wheel convention (0 in
+DISABLED / FAULT, unless the wheel is driven beyond free speed and the bridge brakes), state, error
+bits. After a reboot (a new MotorDriver on the same port) position starts again at 0.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+from collections import deque
+from operator import itemgetter
+from typing import NamedTuple
+
+import can
+
+from firmware.node import Node, Periodic
+
+log = logging.getLogger(__name__)
+
+__all__ = ["MotorDriver", "DriverTelemetry", "ERROR_KEYWORDS", "parse_error_bits", "OVERCURRENT_FRACTION",
+           "DRIVEN_HARD_FRACTION", "CURRENT_SHORTFALL_FRACTION", "STOP_HOLD_MAX_S", "MAX_DT_PERIODS"]
+
+#: |measured current| at or above this fraction of the limit counts as "at the limit"
+#: (a current sensor and a current loop never sit exactly on the number).
+OVERCURRENT_FRACTION = 0.98
+#: |commanded current| at or above this fraction of the limit is "driven hard".
+DRIVEN_HARD_FRACTION = 0.5
+#: measured below (1 - this) × commanded = the supply cannot push the command: back-EMF, rotor turning.
+CURRENT_SHORTFALL_FRACTION = 0.25
+#: after a watchdog ramp reaches zero, wait at most this long for the wheel to stop before disabling.
+STOP_HOLD_MAX_S = 0.05
+#: the integrator and the stop ramp never take a step longer than this many nominal periods
+#: (a real-time hiccup must not dump a large integral step into the motor); the speed estimate
+#: and the fault timers use the true interval.
+MAX_DT_PERIODS = 4.0
+
+#: internal error names -> the keyword that finds their bit in the DBC comment of the error signal
+ERROR_KEYWORDS = {
+    "overcurrent": "over-current",
+    "encoder_loss": "encoder loss",
+    "command_range": "out of range",
+    "watchdog": "watchdog",
+    "estop": "e-stop",
+}
+
+_BIT_ITEM = re.compile(r"^\s*(\d+)\s+(.+?)\s*(?:\(.*\))?\s*\.?\s*$")
+_ALL_NODES = re.compile(r"all\s*\(\s*node\s*=\s*(\d+)\s*\)")
+
+
+def parse_error_bits(comment: str | None) -> dict[str, int]:
+    """{error name: mask} from a comment like 'Error bits: 0 over-current (...), 1 encoder loss, ...'.
+
+    Raises ValueError if a name in ERROR_KEYWORDS has no bit or more than one (the DBC and the
+    firmware disagree: fail at construction, never at run time).
+    """
+    if not comment or ":" not in comment:
+        raise ValueError(f"DriverFeedback.error has no bit list in its DBC comment: {comment!r}")
+    items = []
+    for part in comment.split(":", 1)[1].split(","):
+        m = _BIT_ITEM.match(part)
+        if m:
+            items.append((int(m.group(1)), m.group(2).lower()))
+    out = {}
+    for name, word in ERROR_KEYWORDS.items():
+        hits = [bit for bit, text in items if word in text]
+        if len(hits) != 1:
+            raise ValueError(f"DBC error-bit comment {comment!r}: expected one bit for '{word}', "
+                             f"found {len(hits)}")
+        out[name] = 1 << hits[0]
+    return out
+
+
+class DriverTelemetry(NamedTuple):
+    """A snapshot of a driver for the bench (no CAN); wheel convention, SI units."""
+
+    time_s: float
+    state: int
+    state_name: str
+    error: int
+    setpoint_speed_rad_s: float
+    setpoint_torque_nm: float
+    target_speed_rad_s: float
+    speed_rad_s: float
+    position_counts: int
+    position_rad: float
+    current_command_a: float
+    current_measured_a: float
+
+
+class MotorDriver(Node):
+    """One wheel's motor driver: `MotorDriver(cfg, slot, bus, port)`, then `poll(now)`, `tick(now)`.
+
+    `cfg` is the RobotConfig, `slot` the wheel's index in `cfg.wheels`, `bus` a python-can bus,
+    `port` the wheel's MotorPort. `tick(now)` is meant to run at `cfg.drivers.loop_rate_hz`,
+    right after `poll(now)`; it uses the measured interval between ticks.
+    """
+
+    def __init__(self, cfg, slot: int, bus: can.BusABC, port):
+        if not 0 <= slot < len(cfg.wheels):
+            raise ValueError(f"wheel slot {slot} out of range: the robot has {len(cfg.wheels)} wheels")
+        wheel = cfg.wheels[slot]
+        motor = cfg.wheel_motor(slot)
+        d = cfg.drivers
+        self.slot = slot
+        self.node_id = wheel.node_id
+        self.wheel_name = wheel.name
+        self.inverted = bool(wheel.inverted)
+        super().__init__(f"driver{wheel.node_id}", bus)
+        proto = self.proto
+        self.port = port
+
+        # --- frames and wire constants, all looked up in the DBC ----------------------------------
+        fb = self._fb = proto.node("DriverFeedback", self.node_id)
+        hb = self._hb = proto.node("DriverHeartbeat", self.node_id)
+        states = {name: value for value, name in proto.choices(fb.name, "state").items()}
+        if proto.choices(hb.name, "state") != proto.choices(fb.name, "state"):
+            raise ValueError(f"{fb.name}.state and {hb.name}.state have different VAL_ tables")
+        try:
+            self.DISABLED = states["DISABLED"]
+            self.ENABLED = states["ENABLED"]
+            self.FAULT = states["FAULT"]
+        except KeyError as exc:
+            raise ValueError(f"{fb.name}.state VAL_ table lacks {exc}") from None
+        self.state_names = {v: k for k, v in states.items()}
+        bits = self.error_bits = parse_error_bits(fb.signal("error").comment)
+        self._E_OC = bits["overcurrent"]
+        self._E_ENC = bits["encoder_loss"]
+        self._E_RANGE = bits["command_range"]
+        self._E_WD = bits["watchdog"]
+        self._E_ESTOP = bits["estop"]
+        #: bits that latch FAULT (all but the watchdog)
+        self.latched_mask = self._E_OC | self._E_ENC | self._E_RANGE | self._E_ESTOP
+        fb_canon = ("position", "speed", "current", "state", "error")
+        hb_canon = ("state", "error", "counter")
+        if sorted(fb.signal_names) != sorted(fb_canon) or sorted(hb.signal_names) != sorted(hb_canon):
+            raise ValueError(f"unexpected signals: {fb.name} {fb.signal_names}, {hb.name} {hb.signal_names}")
+        self._fb_order = itemgetter(*[fb_canon.index(n) for n in fb.signal_names])
+        self._hb_order = itemgetter(*[hb_canon.index(n) for n in hb.signal_names])
+        self._hb_modulus = 1 << hb.signal("counter").length
+        self._hb_counter = 0
+
+        cmd = proto["DriverCommand"]
+        self._cmd_node_i = cmd.signal_names.index("node")
+        self._cmd_cmd_i = cmd.signal_names.index("command")
+        self.CMD_ENABLE = proto.value(cmd.name, "command", "ENABLE")
+        self.CMD_DISABLE = proto.value(cmd.name, "command", "DISABLE")
+        self.CMD_CLEAR_ERRORS = proto.value(cmd.name, "command", "CLEAR_ERRORS")
+        m = _ALL_NODES.search(cmd.comment or "")
+        if m is None:
+            raise ValueError(f"{cmd.name}: the DBC comment does not say which node value means 'all'")
+        self._all_nodes = int(m.group(1))
+
+        # setpoints: the packed group frame carrying speed_<slot> / torque_<slot>, and the
+        # per-wheel frame of this node id. Both are accepted (both are addressed to this node).
+        packed = [c for c in proto.kind("WheelSetpoints") if f"speed_{slot}" in c.signal_names]
+        per_wheel = f"WheelSetpoint_{self.node_id}"
+        mode = cfg.bus.protocol.setpoints
+        if mode == "packed" and len(packed) != 1:
+            raise ValueError(f"wheel slot {slot}: no packed setpoint frame carries speed_{slot}")
+        if mode == "per_wheel" and per_wheel not in proto:
+            raise ValueError(f"node {self.node_id}: the DBC has no {per_wheel} frame")
+        self.setpoint_frames: tuple[str, ...] = ()
+        self.max_speed_rad_s = float(d.max_speed_rad_s if d.max_speed_rad_s is not None
+                                     else motor.free_speed_rad_s)
+        if packed:
+            c = packed[0]
+            si, ti = c.signal_names.index(f"speed_{slot}"), c.signal_names.index(f"torque_{slot}")
+            lim = self.max_speed_rad_s + 0.5 * c.signal(f"speed_{slot}").scale
+            self.handlers[c.frame_id] = lambda v, _t, si=si, ti=ti, lim=lim: self._setpoint(v[si], v[ti], lim)
+            self.setpoint_frames += (c.name,)
+        if per_wheel in proto:
+            c = proto[per_wheel]
+            si, ti = c.signal_names.index("speed"), c.signal_names.index("torque")
+            lim = self.max_speed_rad_s + 0.5 * c.signal("speed").scale
+            self.handlers[c.frame_id] = lambda v, _t, si=si, ti=ti, lim=lim: self._setpoint(v[si], v[ti], lim)
+            self.setpoint_frames += (c.name,)
+        self.handlers[cmd.frame_id] = self._on_command
+        self.handlers[proto["EStop"].frame_id] = self._on_estop
+
+        # --- physics of this wheel ----------------------------------------------------------------
+        self._sign = -1 if self.inverted else 1
+        self.counts_per_rev = int(motor.counts_per_wheel_rev)
+        self._rad_per_count = 2.0 * math.pi / self.counts_per_rev
+        bits_ = int(port.counter_bits)
+        self._cmod = 1 << bits_
+        self._cmask = self._cmod - 1
+        self._chalf = self._cmod >> 1
+        self.current_limit_a = float(motor.current_limit_a)
+        nm_per_a = motor.torque_constant_nm_per_a * motor.gear_ratio * motor.gear_efficiency
+        self._a_per_nm = 1.0 / nm_per_a
+        self.torque_limit_nm = self.current_limit_a * nm_per_a
+        self._kp = float(d.velocity_kp_nm_s_per_rad)
+        self._ki = float(d.velocity_ki_nm_per_rad)
+        self._filter_hz = float(d.speed_filter_hz)
+        self.period_s = 1.0 / d.loop_rate_hz
+        self._max_dt = MAX_DT_PERIODS * self.period_s
+        self._wd_timeout = float(d.watchdog_timeout_s)
+        self._wd_ramp = float(d.watchdog_ramp_rad_s2)
+        #: torque feed-forward of the stop ramp: the wheel's own inertia times the ramp (ODrive's
+        #: `inertia * input_vel_accel`); the chassis' share is left to the PI
+        self._ramp_ff = motor.inertia_at_wheel_kgm2 * self._wd_ramp
+        #: the speed estimate lags the wheel by about the filter's time constant plus one period
+        #: (differencing over the last period, output applied over the next): with the feed-forward
+        #: the wheel leads the target by ramp × that lag, so the ramp ends that much early
+        self._ramp_lead = self._wd_ramp * (1.0 / (2.0 * math.pi * self._filter_hz) + self.period_s)
+        self._oc_time = float(d.overcurrent_time_s)
+        self._oc_thresh = OVERCURRENT_FRACTION * self.current_limit_a
+        self._enc_time = float(d.encoder_loss_time_s)
+        self._hard_a = DRIVEN_HARD_FRACTION * self.current_limit_a
+        self._shortfall = 1.0 - CURRENT_SHORTFALL_FRACTION
+        #: one count per tick, as a speed: the resolution of the raw differenced speed
+        self.speed_resolution_rad_s = self._rad_per_count / self.period_s
+        self._zero_band = max(2.0 * self.speed_resolution_rad_s, 0.05)
+        self._auto_enable = bool(d.auto_enable)
+        self._auto_armed = self._auto_enable
+
+        # --- run-time state (plain floats and ints) ----------------------------------------------
+        self._state = self.DISABLED
+        self._error = 0
+        self._now = 0.0
+        self._last_tick: float | None = None
+        self._raw = int(port.encoder_count()) & self._cmask
+        self._count = 0                 # wheel-convention counts since boot, unbounded
+        self._speed = 0.0               # estimate, wheel convention
+        self._alpha = 0.0
+        self._alpha_dt = -1.0
+        self._i_meas = 0.0              # wheel convention
+        self._i_cmd = 0.0               # wheel convention
+        self._integ = 0.0               # integrator, N·m at the wheel
+        self._cmd_speed = 0.0           # last accepted setpoint, wheel convention
+        self._cmd_torque = 0.0
+        self._cmd_time = -math.inf
+        self._target = 0.0              # what the loop follows (the ramp while stopping)
+        self._wd_fed = -math.inf
+        self._stopping = False
+        self._stop_zero_since = -1.0
+        self._oc_since = -1.0           # -1: condition not present
+        self._enc_since = -1.0
+        self.refused_commands = 0
+        self.range_faults = 0
+        #: (time, error name) of the last latched bits, newest last
+        self.fault_log: deque[tuple[float, str]] = deque(maxlen=64)
+
+        self.periodic.append(Periodic(fb.name, 1.0 / d.feedback_rate_hz, self._send_feedback))
+        self.periodic.append(Periodic(hb.name, 1.0 / d.heartbeat_rate_hz, self._send_heartbeat))
+        port.set_current(0.0)
+
+    # ============================================================================================
+    # receive side: handlers run inside poll() / on_frame() ("the CAN interrupt"): store, no loop work
+    def poll(self, now: float, limit: int = 256) -> int:
+        """Drain the bus (Node.poll) with `now` as the receive time of what arrives."""
+        self._now = now
+        return super().poll(now, limit)
+
+    def _setpoint(self, speed: float, torque: float, limit: float) -> None:
+        now = self._now
+        self._wd_fed = now
+        # NaN fails every comparison, so "not (<=)" also catches it
+        if not (-limit <= speed <= limit) or not math.isfinite(torque):
+            self.range_faults += 1
+            self._latch(self._E_RANGE, now)
+            return
+        self._cmd_speed = speed
+        self._cmd_torque = torque
+        self._cmd_time = now
+        if self._state == self.DISABLED and self._auto_armed:
+            self._enable(now)
+
+    def _on_command(self, values: tuple, _t: float) -> None:
+        node = values[self._cmd_node_i]
+        if node != self.node_id and node != self._all_nodes:
+            self.rx_ignored += 1          # a valid command for another driver
+            return
+        c = values[self._cmd_cmd_i]
+        now = self._now
+        if c == self.CMD_ENABLE:
+            self._wd_fed = now
+            self._auto_armed = self._auto_enable
+            if not self._enable(now):
+                self.refused_commands += 1
+        elif c == self.CMD_DISABLE:
+            self._wd_fed = now
+            self._auto_armed = False
+            if self._state == self.ENABLED:
+                self._disable()
+        elif c == self.CMD_CLEAR_ERRORS:
+            self._wd_fed = now
+            self._error = 0
+            self._oc_since = self._enc_since = -1.0
+            if self._state == self.FAULT:
+                self._state = self.DISABLED
+                log.info("%s: errors cleared, DISABLED", self.name)
+        else:
+            self.rejected["bad_command"] += 1
+
+    def _on_estop(self, _values: tuple, _t: float) -> None:
+        self._latch(self._E_ESTOP, self._now)
+
+    # ============================================================================================
+    # transitions
+    def _enable(self, now: float) -> bool:
+        """DISABLED/ENABLED -> ENABLED (closed loop, bumpless from zero integral); False in FAULT."""
+        if self._state == self.FAULT:
+            return False
+        if self._state != self.ENABLED or self._stopping:
+            self._integ = 0.0
+            self._stopping = False
+            self._oc_since = self._enc_since = -1.0
+            if now - self._cmd_time > self._wd_timeout:  # a stale setpoint is no setpoint
+                self._cmd_speed = self._cmd_torque = 0.0
+        self._error &= ~self._E_WD
+        self._wd_fed = now
+        if self._state != self.ENABLED:
+            self._state = self.ENABLED
+            log.info("%s: ENABLED", self.name)
+        return True
+
+    def _disable(self) -> None:
+        self._state = self.DISABLED
+        self._stopping = False
+        self._integ = 0.0
+        self._i_cmd = 0.0
+        self._cmd_speed = self._cmd_torque = 0.0
+        self.port.set_current(0.0)
+        log.info("%s: DISABLED", self.name)
+
+    def _latch(self, mask: int, now: float) -> None:
+        """Latch FAULT with `mask`; the current goes to zero at once."""
+        new = mask & ~self._error
+        self._error |= mask
+        self._state = self.FAULT
+        self._stopping = False
+        self._integ = 0.0
+        self._i_cmd = 0.0
+        self._cmd_speed = self._cmd_torque = 0.0
+        self.port.set_current(0.0)
+        if new:
+            for name, m in self.error_bits.items():
+                if new & m:
+                    self.fault_log.append((now, name))
+                    log.warning("%s: FAULT %s at t=%.6f", self.name, name, now)
+
+    # ============================================================================================
+    # the control tick
+    def tick(self, now: float) -> None:
+        """One loop period: sensors -> supervision -> watchdog -> velocity PI -> port -> transmits."""
+        last = self._last_tick
+        dt = now - last if last is not None else 0.0
+        self._last_tick = now
+        self._now = now
+        port = self.port
+        sign = self._sign
+
+        # 1. encoder: extend the hardware counter by modular differencing; speed estimate
+        raw = port.encoder_count()
+        dc = (raw - self._raw) & self._cmask
+        if dc >= self._chalf:
+            dc -= self._cmod
+        self._raw = raw
+        if sign < 0:
+            dc = -dc
+        self._count += dc
+        if dt > 0.0:
+            if abs(dt - self._alpha_dt) > 1e-9:
+                self._alpha = 1.0 - math.exp(-2.0 * math.pi * self._filter_hz * dt)
+                self._alpha_dt = dt
+            self._speed += self._alpha * (dc * self._rad_per_count / dt - self._speed)
+            if dt > self._max_dt:
+                dt = self._max_dt
+
+        # 2. current sensor and supervision (effects of the previous tick's command)
+        i_meas = port.measured_current() * sign
+        self._i_meas = i_meas
+        state = self._state
+        if state != self.FAULT and dt > 0.0:
+            if abs(i_meas) >= self._oc_thresh:
+                if self._oc_since < 0.0:
+                    self._oc_since = now
+                elif now - self._oc_since >= self._oc_time - 1e-9:
+                    self._latch(self._E_OC, now)
+            else:
+                self._oc_since = -1.0
+            ic = abs(self._i_cmd)
+            if dc == 0 and ic >= self._hard_a and abs(i_meas) < self._shortfall * ic:
+                if self._enc_since < 0.0:
+                    self._enc_since = now
+                elif now - self._enc_since >= self._enc_time - 1e-9:
+                    self._latch(self._E_ENC, now)
+            else:
+                self._enc_since = -1.0
+            state = self._state
+
+        # 3. watchdog and target; 4. velocity PI with feed-forward and anti-windup
+        i_cmd = 0.0
+        if state == self.ENABLED:
+            if not self._stopping and now - self._wd_fed > self._wd_timeout:
+                self._stopping = True
+                self._error |= self._E_WD
+                self._target = self._speed
+                self._stop_zero_since = -1.0
+                log.warning("%s: watchdog expired at t=%.6f, stopping", self.name, now)
+            if self._stopping:
+                step = self._wd_ramp * dt
+                t = self._target
+                end = step + self._ramp_lead
+                if t > end:
+                    t -= step
+                    ff = -self._ramp_ff
+                elif t < -end:
+                    t += step
+                    ff = self._ramp_ff
+                else:
+                    t = ff = 0.0
+                self._target = t
+                if t == 0.0:
+                    if self._stop_zero_since < 0.0:
+                        self._stop_zero_since = now
+                    if abs(self._speed) <= self._zero_band or now - self._stop_zero_since >= STOP_HOLD_MAX_S:
+                        self._disable()
+                        state = self.DISABLED
+            else:
+                t = self._cmd_speed
+                ff = self._cmd_torque
+                self._target = t
+            if state == self.ENABLED:
+                err = t - self._speed
+                integ = self._integ
+                tmax = self.torque_limit_nm
+                tq = ff + self._kp * err + integ
+                if tq > tmax:
+                    tq = tmax
+                    hold = err > 0.0
+                elif tq < -tmax:
+                    tq = -tmax
+                    hold = err < 0.0
+                else:
+                    hold = False
+                if not hold:
+                    integ += self._ki * err * dt
+                    self._integ = tmax if integ > tmax else -tmax if integ < -tmax else integ
+                i_cmd = tq * self._a_per_nm
+        else:
+            self._target = 0.0
+
+        # 5. output
+        self._i_cmd = i_cmd
+        port.set_current(i_cmd * sign)
+
+        # 6. periodic transmits
+        for row in self.periodic:
+            if now + 1e-12 >= row.next_s:
+                row.service(now)
+
+    # ============================================================================================
+    # transmit side
+    def _send_feedback(self, now: float) -> None:
+        self.send(self._fb, self._fb_order((self._count, self._speed, self._i_meas, self._state, self._error)), now)
+
+    def _send_heartbeat(self, now: float) -> None:
+        self.send(self._hb, self._hb_order((self._state, self._error, self._hb_counter)), now)
+        self._hb_counter = (self._hb_counter + 1) % self._hb_modulus
+
+    # ============================================================================================
+    # read-only telemetry (for the bench; wheel convention, SI)
+    @property
+    def state(self) -> int:
+        """DriverFeedback.state value (compare with `.DISABLED` / `.ENABLED` / `.FAULT`)."""
+        return self._state
+
+    @property
+    def state_name(self) -> str:
+        return self.state_names[self._state]
+
+    @property
+    def error(self) -> int:
+        """Error bits as sent on the wire (masks in `.error_bits`)."""
+        return self._error
+
+    @property
+    def errors(self) -> tuple[str, ...]:
+        """Names of the error bits set (keys of ERROR_KEYWORDS)."""
+        return tuple(n for n, m in self.error_bits.items() if self._error & m)
+
+    @property
+    def enabled(self) -> bool:
+        return self._state == self.ENABLED
+
+    @property
+    def faulted(self) -> bool:
+        return self._state == self.FAULT
+
+    @property
+    def stopping(self) -> bool:
+        """True during the watchdog ramp-down."""
+        return self._stopping
+
+    @property
+    def setpoint_speed_rad_s(self) -> float:
+        """Last accepted speed setpoint (0 after disable / fault)."""
+        return self._cmd_speed
+
+    @property
+    def setpoint_torque_nm(self) -> float:
+        """Last accepted feed-forward torque (0 after disable / fault)."""
+        return self._cmd_torque
+
+    @property
+    def target_speed_rad_s(self) -> float:
+        """The velocity the loop follows this tick: the setpoint, or the watchdog ramp."""
+        return self._target
+
+    @property
+    def speed_rad_s(self) -> float:
+        """Estimated wheel speed (the value fed back)."""
+        return self._speed
+
+    @property
+    def position_counts(self) -> int:
+        """Wheel-convention encoder counts since boot (unwrapped; the wire carries the low 24 bits)."""
+        return self._count
+
+    @property
+    def position_rad(self) -> float:
+        return self._count * self._rad_per_count
+
+    @property
+    def current_command_a(self) -> float:
+        """Commanded current this tick, wheel convention (the port receives it times ±1)."""
+        return self._i_cmd
+
+    @property
+    def current_measured_a(self) -> float:
+        """Current sensor reading at the last tick, wheel convention."""
+        return self._i_meas
+
+    def telemetry(self) -> DriverTelemetry:
+        return DriverTelemetry(self._now, self._state, self.state_names[self._state], self._error,
+                               self._cmd_speed, self._cmd_torque, self._target, self._speed,
+                               self._count, self._count * self._rad_per_count, self._i_cmd, self._i_meas)
+
+    def counters(self) -> dict:
+        out = super().counters()
+        out["refused_commands"] = self.refused_commands
+        out["range_faults"] = self.range_faults
+        return out
+
+    def __repr__(self) -> str:
+        return (f"<MotorDriver {self.name} slot {self.slot} ({self.wheel_name}) {self.state_name} "
+                f"error=0x{self._error:02x}>")

@@ -1,0 +1,704 @@
+"""The motor driver node on a recording fake bus with a first-order motor fake (tests/fakes.py).
+
+Time is driven by hand at drivers.loop_rate_hz: each step the motor integrates one period with
+the current of the previous tick, then the driver polls the bus and ticks at the new time, as
+the scheduler does.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import can
+import pytest
+
+from bus.codec import protocol
+from firmware.config import load_robot
+from firmware.driver import (CURRENT_SHORTFALL_FRACTION, DRIVEN_HARD_FRACTION, OVERCURRENT_FRACTION,
+                             MotorDriver, parse_error_bits)
+from fakes import FirstOrderMotor, RecordingBus
+
+P = protocol()
+ROOT = Path(__file__).resolve().parents[1]
+CFG = load_robot(ROOT / "configs" / "mecanum4.yaml")   # slot 0: node 1; slot 1: node 2, inverted
+D = CFG.drivers
+DT = 1.0 / D.loop_rate_hz
+BROADCAST = 0   # DriverCommand node value for "all drivers" (DBC comment of DriverCommand)
+
+
+def config(cfg=CFG, protocol_mode: str | None = None, **drivers):
+    """CFG with drivers.* fields (and optionally bus.protocol.setpoints) replaced."""
+    upd = {}
+    if drivers:
+        upd["drivers"] = cfg.drivers.model_copy(update=drivers)
+    if protocol_mode:
+        proto_cfg = cfg.bus.protocol.model_copy(update={"setpoints": protocol_mode})
+        upd["bus"] = cfg.bus.model_copy(update={"protocol": proto_cfg})
+    return cfg.model_copy(update=upd)
+
+
+def packed_codec(slot: int):
+    (c,) = [c for c in P.kind("WheelSetpoints") if f"speed_{slot}" in c.signal_names]
+    return c
+
+
+class Rig:
+    """One driver, its fake bus and its fake motor, stepped in lockstep."""
+
+    def __init__(self, cfg=CFG, slot: int = 0, motor: FirstOrderMotor | None = None, **motor_kw):
+        self.cfg = cfg
+        self.slot = slot
+        self.node_id = cfg.wheels[slot].node_id
+        self.bus = RecordingBus()
+        self.motor = motor or FirstOrderMotor.from_motor(cfg.wheel_motor(slot), **motor_kw)
+        self.drv = MotorDriver(cfg, slot, self.bus, self.motor)
+        self.dt = 1.0 / cfg.drivers.loop_rate_hz
+        self.k = 0
+        self.fb = P.node("DriverFeedback", self.node_id)
+        self.hb = P.node("DriverHeartbeat", self.node_id)
+        self.sp_packed = packed_codec(slot)
+        self.sp_wheel = P.node("WheelSetpoint", self.node_id)
+
+    @property
+    def t(self) -> float:
+        return self.k * self.dt
+
+    # -- frames --------------------------------------------------------------------------------
+    def setpoint(self, speed: float, torque: float = 0.0, mode: str | None = None) -> None:
+        mode = mode or self.cfg.bus.protocol.setpoints
+        if mode == "packed":
+            c = self.sp_packed
+            vals = {n: 0.0 for n in c.signal_names}
+            vals[f"speed_{self.slot}"] = speed
+            vals[f"torque_{self.slot}"] = torque
+            self.bus.inject(c.message(vals, timestamp=self.t))
+        else:
+            self.bus.inject(self.sp_wheel.message({"speed": speed, "torque": torque}, timestamp=self.t))
+
+    def command(self, name: str | int, node: int | None = None) -> None:
+        value = P.value("DriverCommand", "command", name) if isinstance(name, str) else name
+        self.bus.inject(P["DriverCommand"].message(
+            {"node": self.node_id if node is None else node, "command": value}, timestamp=self.t))
+
+    def estop(self) -> None:
+        self.bus.inject(P["EStop"].message({"source": 0}, timestamp=self.t))
+
+    # -- time ----------------------------------------------------------------------------------
+    def step(self, n: int = 1, speed: float | None = None, torque: float = 0.0, each=None) -> None:
+        for _ in range(n):
+            self.motor.step(self.dt)
+            self.k += 1
+            if speed is not None:
+                self.setpoint(speed, torque)
+            t = self.t
+            self.drv.poll(t)
+            self.drv.tick(t)
+            if each is not None:
+                each(self)
+
+    def run(self, seconds: float, **kw) -> None:
+        self.step(round(seconds / self.dt), **kw)
+
+    def run_until(self, cond, max_s: float, **kw) -> float:
+        """Step until cond(rig) holds; return the time it first held (fail after max_s)."""
+        for _ in range(round(max_s / self.dt)):
+            self.step(**kw)
+            if cond(self):
+                return self.t
+        raise AssertionError(f"condition not met within {max_s} s (state {self.drv.state_name}, "
+                             f"errors {self.drv.errors})")
+
+    def enable(self, speed: float = 0.0, settle_s: float = 0.0) -> None:
+        self.command("ENABLE")
+        self.step(speed=speed)
+        assert self.drv.enabled
+        if settle_s:
+            self.run(settle_s, speed=speed)
+
+    # -- observations --------------------------------------------------------------------------
+    def feedback(self) -> list[dict]:
+        return self.bus.decoded(self.fb)
+
+    def heartbeats(self) -> list[dict]:
+        return self.bus.decoded(self.hb)
+
+    def bit(self, name: str) -> int:
+        return self.drv.error_bits[name]
+
+
+@pytest.fixture
+def make_rig():
+    rigs = []
+
+    def make(*args, **kw) -> Rig:
+        r = Rig(*args, **kw)
+        rigs.append(r)
+        return r
+
+    yield make
+    for r in rigs:
+        r.bus.shutdown()
+
+
+@pytest.fixture
+def rig(make_rig) -> Rig:
+    return make_rig()
+
+
+# ============================================================================================ wire
+def test_error_bits_and_states_come_from_the_dbc():
+    fb = P.node("DriverFeedback", 1)
+    bits = parse_error_bits(fb.signal("error").comment)
+    assert bits == {"overcurrent": 1, "encoder_loss": 2, "command_range": 4, "watchdog": 8, "estop": 16}
+    with RecordingBus() as bus:
+        drv = MotorDriver(CFG, 0, bus, FirstOrderMotor())
+        assert drv.error_bits == bits
+        assert {drv.DISABLED: "DISABLED", drv.ENABLED: "ENABLED", drv.FAULT: "FAULT"} == P.choices(fb.name, "state")
+        assert drv.latched_mask == bits["overcurrent"] | bits["encoder_loss"] | bits["command_range"] | bits["estop"]
+
+
+def test_a_dbc_comment_without_a_bit_for_every_fault_is_a_construction_error():
+    with pytest.raises(ValueError, match="encoder loss"):
+        parse_error_bits("Error bits: 0 over-current, 2 command out of range, 3 watchdog, 4 e-stop.")
+    with pytest.raises(ValueError, match="no bit list"):
+        parse_error_bits(None)
+
+
+def test_a_slot_outside_the_robot_is_a_construction_error():
+    with RecordingBus() as bus, pytest.raises(ValueError, match="slot 9"):
+        MotorDriver(CFG, 9, bus, FirstOrderMotor())
+
+
+# ======================================================================================= lifecycle
+def test_driver_boots_disabled_with_zero_current(rig):
+    rig.run(0.05)
+    assert rig.drv.state == rig.drv.DISABLED and rig.drv.error == 0
+    assert rig.motor.commanded_a == 0.0 and rig.motor.speed_rad_s == 0.0
+    fb = rig.feedback()
+    assert fb and all(f["state"] == rig.drv.DISABLED and f["error"] == 0 for f in fb)
+
+
+def test_enable_for_its_node_closes_the_velocity_loop(rig):
+    rig.enable()
+    rig.run(0.4, speed=5.0)
+    assert rig.drv.state_name == "ENABLED"
+    assert rig.motor.speed_rad_s == pytest.approx(5.0, abs=0.1)
+    assert rig.feedback()[-1]["state"] == rig.drv.ENABLED
+
+
+def test_enable_addressed_to_all_nodes_enables_every_driver(make_rig):
+    a, b = make_rig(slot=0), make_rig(slot=3)
+    for r in (a, b):
+        r.command("ENABLE", node=BROADCAST)
+        r.step()
+        assert r.drv.enabled
+
+
+def test_a_command_for_another_node_is_ignored_not_rejected(rig):
+    rig.command("ENABLE", node=rig.node_id + 1)
+    rig.step()
+    assert not rig.drv.enabled
+    assert rig.drv.rx_ignored == 1 and not rig.drv.rejected
+
+
+def test_setpoints_do_not_move_a_disabled_driver_without_auto_enable(rig):
+    rig.run(0.2, speed=5.0)
+    assert rig.drv.state == rig.drv.DISABLED
+    assert rig.motor.set_calls > 0 and rig.motor.commanded_a == 0.0 and rig.motor.speed_rad_s == 0.0
+    assert rig.drv.setpoint_speed_rad_s == pytest.approx(5.0, abs=0.002)   # stored, not followed
+
+
+def test_auto_enable_closes_the_loop_on_the_first_setpoint(make_rig):
+    rig = make_rig(config(auto_enable=True))
+    rig.run(0.05)
+    assert not rig.drv.enabled
+    rig.step(speed=4.0)
+    assert rig.drv.enabled
+    rig.run(0.4, speed=4.0)
+    assert rig.motor.speed_rad_s == pytest.approx(4.0, abs=0.1)
+
+
+def test_disable_removes_current_at_once_and_wins_over_auto_enable(make_rig):
+    rig = make_rig(config(auto_enable=True))
+    rig.run(0.3, speed=8.0)
+    assert rig.drv.enabled and abs(rig.motor.commanded_a) > 0.0
+    rig.command("DISABLE")
+    rig.drv.poll(rig.t)                       # the receive handler alone, before any tick
+    assert rig.drv.state == rig.drv.DISABLED and rig.motor.commanded_a == 0.0
+    rig.run(0.1, speed=8.0)                   # the setpoint stream goes on: DISABLE still wins
+    assert rig.drv.state == rig.drv.DISABLED and rig.motor.commanded_a == 0.0
+    rig.command("ENABLE")                     # ENABLE re-arms auto-enable
+    rig.run(0.05, speed=8.0)
+    assert rig.drv.enabled
+
+
+def test_an_unknown_command_value_is_counted_as_rejected(rig):
+    rig.command(7)
+    rig.step()
+    assert rig.drv.rejected["bad_command"] == 1 and rig.drv.state == rig.drv.DISABLED
+
+
+def test_enable_is_refused_while_faulted(rig):
+    rig.estop()
+    rig.step()
+    rig.command("ENABLE")
+    rig.step()
+    assert rig.drv.faulted and rig.drv.refused_commands == 1
+
+
+# ======================================================================================== watchdog
+@pytest.mark.parametrize("mode", ["packed", "per_wheel"])
+@pytest.mark.parametrize("speed", [20.0, -12.0])
+def test_after_the_last_setpoint_the_wheel_is_at_zero_and_the_driver_disabled_within_timeout_plus_ramp(
+        make_rig, mode, speed):
+    rig = make_rig(config(protocol_mode=mode))
+    rig.enable(speed, settle_s=0.5)
+    assert rig.motor.speed_rad_s == pytest.approx(speed, abs=0.1)
+    t_last = rig.t
+    ramp_s = abs(speed) / D.watchdog_ramp_rad_s2
+    # the driver holds the last setpoint until the watchdog expires ...
+    rig.run(D.watchdog_timeout_s - 2 * DT)
+    assert rig.drv.enabled and rig.drv.error == 0
+    assert rig.motor.speed_rad_s == pytest.approx(speed, abs=0.1)
+    # ... then ramps down and disables itself within timeout + ramp time (+ 3 ticks of detection)
+    trace = []
+    rig.run(ramp_s + 0.030, each=lambda r: trace.append((r.t, r.drv.state, r.motor.speed_rad_s)))
+    t_dis, w_dis = next((t, w) for t, s, w in trace if s == rig.drv.DISABLED)
+    assert t_dis - t_last <= D.watchdog_timeout_s + ramp_s + 3 * DT
+    assert abs(w_dis) < 0.2                                   # the wheel is stopped when it lets go
+    assert rig.drv.state == rig.drv.DISABLED                  # disabled, not faulted
+    assert rig.drv.errors == ("watchdog",)
+    assert rig.motor.commanded_a == 0.0
+    assert abs(rig.motor.speed_rad_s) < 0.2
+    # the wheel followed the ramp down (within 5 ms of ramp), never reversing
+    for t, s, w in trace:
+        if s == rig.drv.ENABLED:
+            ramp = max(0.0, abs(speed) - D.watchdog_ramp_rad_s2 * (t - t_last - D.watchdog_timeout_s))
+            assert abs(abs(w) - ramp) <= 0.005 * D.watchdog_ramp_rad_s2
+            assert w * speed > -0.2
+    fb = rig.feedback()[-1]
+    assert fb["state"] == rig.drv.DISABLED and fb["error"] == rig.bit("watchdog")
+
+
+@pytest.mark.parametrize("feeder", ["packed", "per_wheel", "command"])
+def test_every_frame_addressed_to_the_node_feeds_the_watchdog(rig, feeder):
+    rig.enable(0.0)
+    period = int(round(0.8 * D.watchdog_timeout_s / DT))
+    for k in range(int(1.0 / DT)):
+        if k % period == 0:
+            if feeder == "command":
+                rig.command("CLEAR_ERRORS", node=BROADCAST)
+            else:
+                rig.setpoint(1.0, mode=feeder)
+        rig.step()
+    assert rig.drv.enabled and rig.drv.error == 0
+
+
+def test_frames_for_other_nodes_do_not_feed_the_watchdog(rig):
+    rig.enable(0.0)
+    other_group = packed_codec(2)
+    for k in range(int(0.3 / DT)):
+        if k % 10 == 0:
+            rig.bus.inject(other_group.message({}, timestamp=rig.t))
+            rig.bus.inject(P.node("WheelSetpoint", 2).message({"speed": 1.0}))
+            rig.command("CLEAR_ERRORS", node=2)
+            rig.bus.inject(P["TwistCommand"].message({"vx": 0.1}))
+        rig.step()
+    assert rig.drv.state == rig.drv.DISABLED and rig.drv.errors == ("watchdog",)
+
+
+def test_enable_without_setpoints_times_out(rig):
+    rig.enable()
+    t_en = rig.t
+    t_off = rig.run_until(lambda r: not r.drv.enabled, 1.0)
+    assert D.watchdog_timeout_s < t_off - t_en <= D.watchdog_timeout_s + 3 * DT
+    assert rig.drv.errors == ("watchdog",)
+
+
+def test_the_watchdog_bit_is_not_latched_and_enable_clears_it(rig):
+    rig.enable(3.0, settle_s=0.2)
+    rig.run(0.3)
+    assert rig.drv.state == rig.drv.DISABLED and rig.drv.errors == ("watchdog",)
+    rig.command("ENABLE")
+    rig.step(speed=3.0)
+    assert rig.drv.enabled and rig.drv.error == 0
+
+
+def test_with_auto_enable_a_resumed_setpoint_stream_re_enables_after_a_watchdog_stop(make_rig):
+    rig = make_rig(config(auto_enable=True))
+    rig.run(0.3, speed=5.0)
+    rig.run(0.3)
+    assert rig.drv.state == rig.drv.DISABLED and rig.drv.errors == ("watchdog",)
+    rig.run(0.3, speed=5.0)
+    assert rig.drv.enabled and rig.drv.error == 0
+    assert rig.motor.speed_rad_s == pytest.approx(5.0, abs=0.15)
+
+
+def test_a_setpoint_during_the_watchdog_ramp_does_not_cancel_the_stop(rig):
+    rig.enable(20.0, settle_s=0.4)
+    rig.run_until(lambda r: r.drv.stopping, 0.5)
+    rig.run(0.03, speed=20.0)
+    assert rig.drv.stopping and rig.drv.target_speed_rad_s < 20.0 - D.watchdog_ramp_rad_s2 * 0.025
+    rig.run_until(lambda r: r.drv.state == r.drv.DISABLED, 0.3, speed=20.0)
+
+
+def test_enable_during_the_watchdog_ramp_resumes_control(rig):
+    rig.enable(20.0, settle_s=0.4)
+    rig.run_until(lambda r: r.drv.stopping, 0.5)
+    rig.command("ENABLE")
+    rig.step(speed=10.0)
+    assert rig.drv.enabled and not rig.drv.stopping and rig.drv.error == 0
+    rig.run(0.4, speed=10.0)
+    assert rig.motor.speed_rad_s == pytest.approx(10.0, abs=0.1)
+
+
+# ========================================================================================== e-stop
+def test_estop_latches_fault_and_cuts_current_inside_the_receive_handler(rig):
+    rig.enable(10.0, settle_s=0.3)
+    assert abs(rig.motor.commanded_a) > 0.0
+    rig.estop()
+    rig.drv.poll(rig.t)                         # handler only: no tick yet
+    assert rig.drv.faulted and rig.motor.commanded_a == 0.0
+    assert rig.drv.errors == ("estop",)
+    rig.run(0.2, speed=10.0)                    # setpoints keep coming: nothing moves
+    assert rig.drv.faulted and rig.motor.commanded_a == 0.0 and rig.drv.current_command_a == 0.0
+    fb = rig.feedback()[-1]
+    assert fb["state"] == rig.drv.FAULT and fb["error"] == rig.bit("estop")
+
+
+def test_estop_is_cleared_only_by_clear_errors_and_then_needs_enable(rig):
+    rig.estop()
+    rig.step()
+    for cmd in ("ENABLE", "DISABLE"):
+        rig.command(cmd)
+        rig.step()
+        assert rig.drv.faulted and rig.drv.errors == ("estop",)
+    rig.command("CLEAR_ERRORS", node=BROADCAST)
+    rig.step()
+    assert rig.drv.state == rig.drv.DISABLED and rig.drv.error == 0
+    rig.run(0.1, speed=2.0)
+    assert rig.drv.state == rig.drv.DISABLED
+    rig.enable(2.0)
+    assert rig.drv.enabled
+
+
+# ========================================================================================== faults
+def test_a_stalled_motor_held_at_the_current_limit_latches_over_current(make_rig):
+    rig = make_rig()
+    rig.motor.stalled = True
+    limit = CFG.wheel_motor(0).current_limit_a
+    rig.enable(10.0)
+    t_sat = rig.run_until(lambda r: abs(r.motor.measured_current()) >= OVERCURRENT_FRACTION * limit, 0.5,
+                          speed=10.0)
+    t_fault = rig.run_until(lambda r: r.drv.faulted, 2.0, speed=10.0)
+    assert D.overcurrent_time_s <= t_fault - t_sat <= D.overcurrent_time_s + 2 * DT
+    assert rig.drv.errors == ("overcurrent",)           # a stall is not an encoder loss
+    assert rig.motor.commanded_a == 0.0
+    assert rig.feedback()[-1]["error"] == rig.bit("overcurrent")
+
+
+def test_current_at_the_limit_for_less_than_the_over_current_time_does_not_trip(rig):
+    rig.motor.stalled = True
+    rig.enable(10.0)
+    rig.run(D.overcurrent_time_s * 0.8, speed=10.0)
+    rig.motor.stalled = False
+    rig.run(1.0, speed=10.0)
+    rig.run(1.0, speed=-30.0)                            # a big reversal saturates briefly too
+    assert rig.drv.enabled and rig.drv.error == 0
+
+
+@pytest.mark.parametrize("when", ["at_rest", "at_speed"])
+def test_a_dead_encoder_while_driven_latches_encoder_loss(rig, when):
+    if when == "at_rest":
+        rig.motor.dead_encoder = True
+        rig.enable(10.0)
+    else:
+        rig.enable(10.0, settle_s=0.4)
+        rig.motor.dead_encoder = True
+    t0 = rig.t
+    t_fault = rig.run_until(lambda r: r.drv.faulted, 1.0, speed=10.0)
+    assert rig.drv.errors == ("encoder_loss",)
+    assert t_fault - t0 < D.overcurrent_time_s           # found before the current timer could
+    assert t_fault - t0 >= D.encoder_loss_time_s
+    assert rig.motor.commanded_a == 0.0
+
+
+@pytest.mark.parametrize("stalled,amps,faults", [
+    (True, 0.4, ()),                      # gentle current, frozen counter: not driven hard
+    (True, 0.7, ()),                      # driven hard but the full current flows: a stall, not a lost encoder
+    (False, 0.4, ()),                     # gentle current on a free rotor with a dead counter
+    (False, 0.7, ("encoder_loss",)),      # driven hard, back-EMF eats the current, counter frozen
+])
+def test_encoder_loss_needs_a_hard_drive_and_a_turning_rotor(rig, stalled, amps, faults):
+    """Feed-forward torque only (speed setpoint 0; the dead counter keeps the PI silent): the
+    command is `amps` × the current limit."""
+    rig.motor.stalled = stalled
+    rig.motor.dead_encoder = True
+    torque = amps * rig.drv.torque_limit_nm
+    rig.enable(0.0)
+    rig.run(0.8 * D.overcurrent_time_s, speed=0.0, torque=torque)
+    assert rig.drv.errors == faults
+    if not faults:
+        assert abs(rig.drv.current_command_a) == pytest.approx(amps * rig.drv.current_limit_a, rel=1e-3)
+        assert (amps >= DRIVEN_HARD_FRACTION) == (abs(rig.drv.current_command_a) >= DRIVEN_HARD_FRACTION
+                                                  * rig.drv.current_limit_a)
+    else:
+        assert abs(rig.motor.measured_current()) < (1 - CURRENT_SHORTFALL_FRACTION) * amps * rig.drv.current_limit_a
+
+
+@pytest.mark.parametrize("mode", ["packed", "per_wheel"])
+def test_a_speed_setpoint_beyond_the_free_speed_latches_command_out_of_range(make_rig, mode):
+    rig = make_rig(config(protocol_mode=mode))
+    free = CFG.wheel_motor(0).free_speed_rad_s
+    rig.enable(0.0)
+    rig.run(0.05, speed=free - 0.01)                     # just inside: accepted
+    assert rig.drv.enabled and rig.drv.error == 0
+    rig.setpoint(-(free + 0.1))
+    rig.drv.poll(rig.t)
+    assert rig.drv.faulted and rig.drv.errors == ("command_range",)
+    assert rig.motor.commanded_a == 0.0
+    assert rig.drv.range_faults == 1
+
+
+def test_the_configured_max_speed_overrides_the_free_speed(make_rig):
+    rig = make_rig(config(max_speed_rad_s=10.0))
+    rig.enable(9.99, settle_s=0.05)
+    assert rig.drv.error == 0
+    rig.step(speed=10.05)
+    assert rig.drv.errors == ("command_range",)
+
+
+@pytest.mark.parametrize("bad", [(math.nan, 0.0), (math.inf, 0.0), (1.0, math.nan), (1.0, -math.inf)])
+def test_a_non_finite_setpoint_latches_command_out_of_range(rig, bad):
+    rig.enable(1.0)
+    values = {"speed": bad[0], "torque": bad[1]}
+    c = rig.sp_wheel
+    rig.drv.handlers[c.frame_id](tuple(values[n] for n in c.signal_names), rig.t)
+    assert rig.drv.faulted and rig.drv.errors == ("command_range",)
+    rig.run(0.05, speed=1.0)
+    assert rig.motor.commanded_a == 0.0 and math.isfinite(rig.drv.speed_rad_s)
+
+
+# ================================================================================ malformed frames
+def _ours(rig) -> int:
+    return rig.sp_packed.frame_id
+
+
+@pytest.mark.parametrize("kind,reason", [
+    ("short_dlc", "bad_dlc"), ("long_dlc", "bad_dlc"), ("empty", "bad_dlc"), ("unknown_id", "unknown_id"),
+    ("remote", "remote"), ("error_frame", "error_frame"), ("extended", "extended"),
+])
+def test_malformed_frames_are_counted_and_ignored(rig, kind, reason):
+    rig.enable(0.0)
+    good = rig.sp_packed.message({f"speed_{rig.slot}": 5.0})
+    msgs = {
+        "short_dlc": can.Message(arbitration_id=_ours(rig), data=good.data[:7], is_extended_id=False),
+        "long_dlc": can.Message(arbitration_id=P["DriverCommand"].frame_id, data=b"\x01\x01\x00",
+                                is_extended_id=False),
+        "empty": can.Message(arbitration_id=P["EStop"].frame_id, data=b"", is_extended_id=False),
+        "unknown_id": can.Message(arbitration_id=0x555, data=good.data, is_extended_id=False),
+        "remote": can.Message(arbitration_id=_ours(rig), is_remote_frame=True, dlc=8, is_extended_id=False),
+        "error_frame": can.Message(is_error_frame=True, arbitration_id=_ours(rig)),
+        "extended": can.Message(arbitration_id=_ours(rig), data=good.data, is_extended_id=True),
+    }
+    t0, rx0 = rig.t, rig.drv.rx_frames
+    n = int(0.3 / DT)
+    for _ in range(n):
+        rig.bus.inject(msgs[kind])
+        rig.step()
+    assert rig.drv.rejected == {reason: n}
+    assert rig.drv.rx_frames == rx0 + n and rig.drv.rx_ignored == 0
+    assert rig.drv.setpoint_speed_rad_s == 0.0 and rig.motor.speed_rad_s == pytest.approx(0.0, abs=1e-9)
+    # none of them fed the watchdog (the driver stopped) and none latched a fault
+    assert rig.drv.state == rig.drv.DISABLED and rig.drv.errors == ("watchdog",)
+    assert rig.t - t0 > D.watchdog_timeout_s
+
+
+def test_valid_frames_for_other_nodes_are_ignored_not_rejected(rig):
+    others = [P.node("DriverFeedback", 2).message({"speed": 3.0}), P["TwistCommand"].message({"vx": 1.0}),
+              P.node("WheelSetpoint", 3).message({"speed": 50.0}), packed_codec(2).message({"speed_2": 60.0}),
+              P["ControllerCommand"].message({"command": 1})]
+    rig.bus.inject(*others)
+    rig.step()
+    assert rig.drv.rx_ignored == len(others) and not rig.drv.rejected and rig.drv.error == 0
+
+
+# ======================================================================================= inversion
+def test_an_inverted_wheel_drives_its_motor_negatively_and_feeds_back_positive(make_rig):
+    rig = make_rig(slot=1)
+    assert CFG.wheels[1].inverted
+    rig.enable(8.0)
+    rig.step(5, speed=8.0)
+    assert rig.motor.commanded_a < 0.0 < rig.drv.current_command_a
+    rig.run(0.4, speed=8.0)
+    assert rig.motor.speed_rad_s == pytest.approx(-8.0, abs=0.1)
+    assert rig.drv.speed_rad_s == pytest.approx(8.0, abs=0.1)
+    fb = rig.feedback()
+    assert fb[-1]["speed"] == pytest.approx(8.0, abs=0.1)
+    assert fb[-1]["position"] > fb[-50]["position"]      # counts up in the wheel convention
+    assert rig.motor.true_count < 0 < rig.drv.position_counts == -rig.motor.true_count
+
+
+def test_an_inverted_wheel_feed_forward_torque_reaches_the_motor_negated(make_rig):
+    cfg = config(velocity_kp_nm_s_per_rad=0.0, velocity_ki_nm_per_rad=0.0)
+    a, b = make_rig(cfg, slot=0), make_rig(cfg, slot=1)
+    m = CFG.wheel_motor(0)
+    expected = 1.0 / (m.torque_constant_nm_per_a * m.gear_ratio * m.gear_efficiency)
+    for r, sign in ((a, 1.0), (b, -1.0)):
+        r.enable(0.0)
+        r.step(speed=0.0, torque=1.0)
+        assert r.motor.commanded_a == pytest.approx(sign * expected, rel=1e-3)
+        assert r.drv.current_command_a == pytest.approx(expected, rel=1e-3)
+
+
+def test_the_current_command_never_exceeds_the_limit(rig):
+    limit = CFG.wheel_motor(0).current_limit_a
+    rig.enable(0.0)
+    peak = []
+    rig.run(0.2, speed=0.0, torque=30.0, each=lambda r: peak.append(abs(r.motor.commanded_a)))
+    rig.run(0.2, speed=-30.0, torque=-30.0, each=lambda r: peak.append(abs(r.motor.commanded_a)))
+    assert max(peak) == pytest.approx(limit, rel=1e-12) and max(peak) <= limit
+
+
+# ========================================================================================= encoder
+@pytest.mark.parametrize("slot,speed", [(0, 60.0), (0, -60.0), (1, 45.0)])
+def test_position_in_feedback_stays_continuous_through_many_counter_wraps(make_rig, slot, speed):
+    rig = make_rig(slot=slot, viscous_nm_s_per_rad=0.0, coulomb_nm=0.0, supply_voltage_v=None,
+                   count_offset=65_000)
+    rig.motor.spin(speed)
+    c0 = rig.motor.true_count
+    sign = -1 if CFG.wheels[slot].inverted else 1
+    truth = {}
+    rig.run(3.0, each=lambda r: truth.__setitem__(round(r.t / DT), sign * (r.motor.true_count - c0)))
+    wraps = abs(rig.motor.true_count - c0) / (1 << rig.motor.counter_bits)
+    assert wraps > 20
+    pos_mod = 1 << rig.fb.signal("position").length
+    fb = rig.feedback()
+    unwrapped, prev, acc = [], None, 0
+    for f in fb:
+        p = f["position"]
+        if prev is not None:
+            dp = (p - prev) % pos_mod
+            acc += dp - pos_mod if dp >= pos_mod // 2 else dp
+        prev = p
+        unwrapped.append(acc)
+    first = truth[round(fb[0]["_t"] / DT)]
+    for f, u in zip(fb, unwrapped):
+        assert u + first == truth[round(f["_t"] / DT)]
+    assert fb[0]["position"] == first % pos_mod
+    assert rig.drv.position_counts == truth[rig.k]
+    assert rig.drv.position_rad == pytest.approx(truth[rig.k] * 2 * math.pi / rig.drv.counts_per_rev)
+
+
+@pytest.mark.parametrize("speed", [0.37, 3.3, 7.77, -12.345, 29.1])
+def test_speed_estimate_is_within_one_count_per_tick_of_the_true_speed(make_rig, speed):
+    rig = make_rig(viscous_nm_s_per_rad=0.0, coulomb_nm=0.0, supply_voltage_v=None)
+    rig.motor.spin(speed)
+    q = 2 * math.pi / rig.drv.counts_per_rev / DT            # one count per tick, as a speed
+    assert q == pytest.approx(rig.drv.speed_resolution_rad_s)
+    rig.run(0.05)                                             # filter transient: many time constants
+    n0 = len(rig.feedback())
+    errs = []
+    rig.run(1.0, each=lambda r: errs.append(r.drv.speed_rad_s - speed))
+    assert max(abs(e) for e in errs) <= q
+    half_lsb = rig.fb.signal("speed").scale / 2
+    fb_errs = [f["speed"] - speed for f in rig.feedback()[n0:]]
+    assert max(abs(e) for e in fb_errs) <= q + half_lsb + 1e-12
+    # ... and the quantization is really there (no magic knowledge of the true speed)
+    assert max(abs(e) for e in errs) > 0.05 * q
+    assert len({round(f["speed"], 6) for f in rig.feedback()[n0:]}) > 1
+
+
+# =================================================================================== velocity loop
+@pytest.mark.parametrize("start,target", [(0.0, 10.0), (0.0, -10.0), (10.0, -10.0), (0.0, 25.0)])
+def test_velocity_loop_tracks_a_step_setpoint(rig, start, target):
+    """Stated performance with the default gains (Kp 0.25, Ki 5 at the wheel, J 5.3e-3 kg m²):
+    within 2 % of the step (or 0.2 rad/s) after 0.20 s (measured: 0.157 s), mean error of the
+    last 0.2 s of a 1 s window below 0.02 rad/s, overshoot below 25 % (measured: 18-21 %, from
+    the PI zero at Ki/Kp = 20 rad/s)."""
+    rig.enable(start, settle_s=0.5 if start else 0.0)
+    t0 = rig.t
+    trace = []
+    rig.run(1.0, speed=target, each=lambda r: trace.append((r.t - t0, r.motor.speed_rad_s)))
+    step = abs(target - start)
+    band = max(0.02 * step, 0.2)
+    settled = [abs(w - target) <= band for _, w in trace]
+    last_out = max((t for (t, _), ok in zip(trace, settled) if not ok), default=0.0)
+    assert last_out <= 0.20
+    tail = [w - target for t, w in trace if t > 0.8]
+    assert abs(sum(tail) / len(tail)) < 0.02
+    overshoot = max((w - target) * math.copysign(1, target - start) for _, w in trace)
+    assert overshoot < 0.25 * step
+    assert rig.drv.error == 0
+
+
+def test_anti_windup_the_integral_stops_growing_once_the_output_saturates(make_rig):
+    """A stall held for 0.2 s or for 0.8 s ends the same way once released: the integrator froze
+    when the current hit the limit instead of winding up for as long as the wheel was held."""
+    peaks = []
+    for hold_s in (0.2, 0.8):
+        r = make_rig()
+        r.enable(0.0)
+        r.motor.stalled = True
+        r.run(hold_s, speed=10.0)
+        assert abs(r.motor.commanded_a) == pytest.approx(CFG.wheel_motor(0).current_limit_a)
+        r.motor.stalled = False
+        ws = []
+        r.run(0.8, speed=10.0, each=lambda rr: ws.append(rr.motor.speed_rad_s))
+        peaks.append(max(ws))
+        assert r.motor.speed_rad_s == pytest.approx(10.0, abs=0.1) and r.drv.error == 0
+    assert peaks[1] == pytest.approx(peaks[0], abs=0.05)
+
+
+# ======================================================================== feedback and heartbeat
+def test_feedback_and_heartbeat_go_out_at_their_rates_in_every_state(rig):
+    def window(state_name):
+        n_fb, n_hb = len(rig.feedback()), len(rig.heartbeats())
+        rig.run(1.0, speed=2.0 if state_name != "DISABLED" else None)
+        fb, hb = rig.feedback()[n_fb:], rig.heartbeats()[n_hb:]
+        assert rig.drv.state_name == state_name
+        assert abs(len(fb) - D.feedback_rate_hz) <= 1 and abs(len(hb) - D.heartbeat_rate_hz) <= 1
+        assert {f["state"] for f in fb} == {rig.drv.state} == {h["state"] for h in hb}
+        gaps = [b["_t"] - a["_t"] for a, b in zip(fb, fb[1:])]
+        assert max(gaps) == pytest.approx(1.0 / D.feedback_rate_hz, abs=1e-9)
+
+    window("DISABLED")
+    rig.command("ENABLE")
+    window("ENABLED")
+    rig.estop()
+    window("FAULT")
+    hb = rig.heartbeats()[-1]
+    assert hb["error"] == rig.bit("estop")
+
+
+def test_the_heartbeat_counter_rolls_over(make_rig):
+    rig = make_rig(config(heartbeat_rate_hz=200.0))
+    rig.run(1.5)
+    counters = [h["counter"] for h in rig.heartbeats()]
+    mod = 1 << rig.hb.signal("counter").length
+    assert len(counters) > mod
+    assert counters == [i % mod for i in range(len(counters))]
+
+
+def test_feedback_reports_the_measured_current_and_telemetry_agrees(make_rig):
+    rig = make_rig(slot=1)                         # inverted: the port sees the opposite sign
+    rig.enable(15.0)
+    rig.step(3, speed=15.0)
+    fb = rig.feedback()[-1]
+    tel = rig.drv.telemetry()
+    assert rig.motor.measured_current() < 0 < tel.current_measured_a
+    assert fb["current"] == pytest.approx(tel.current_measured_a, abs=0.011)
+    assert fb["speed"] == pytest.approx(tel.speed_rad_s, abs=0.0011)
+    assert fb["state"] == tel.state and tel.state_name == "ENABLED"
+    assert tel.setpoint_speed_rad_s == pytest.approx(15.0, abs=0.001) == tel.target_speed_rad_s
+    assert tel.position_counts == rig.drv.position_counts and tel.time_s == rig.t
+    rig.run(0.5)                                   # watchdog: disabled, current 0 on the wire
+    assert rig.feedback()[-1]["current"] == 0.0
+
+
+def test_send_failures_are_counted_never_raised(rig):
+    rig.bus.fail_send = True
+    rig.enable(3.0)
+    rig.run(0.1, speed=3.0)
+    assert rig.drv.tx_errors > 0 and rig.drv.tx_frames == 0 and rig.drv.enabled
