@@ -1,0 +1,22 @@
+"""Performance budget of the plant: a 4-wheel step (all wheels, one substep) <= 30 us median."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from sim.plant_bench import bench_plant_step
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+
+
+def test_four_wheel_plant_step_fits_the_30us_budget():
+    r = bench_plant_step(CONFIG_DIR / "mecanum4.yaml", 5000, warmup=200)
+    assert r["wheels"] == 4 and r["substeps"] == 1 and r["n"] == 5000
+    assert 0.0 < r["median_us"] <= r["p99_us"]
+    assert r["median_us"] <= 30.0, r
+
+
+def test_bench_reports_the_slipping_path_too():
+    r = bench_plant_step(CONFIG_DIR / "kiwi3.yaml", 1000, warmup=100, slipping=True)
+    assert r["slipping"] and r["wheels"] == 3
+    assert r["realtime_factor"] == r["step_s"] / (r["median_us"] * 1e-6)
