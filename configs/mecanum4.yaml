@@ -77,7 +77,7 @@ plant:
   friction_iterations: 4
   load_transfer: false
   encoder_noise_counts: 0.0
-  initial_pose: [0.0, 0.0, 0.0]
+  initial_pose: [0.0, 0.0, 0.0]  # [x_m, y_m, heading_deg] in the world frame
   arena:
     size_m: [12.0, 12.0]        # walls around the origin; null for an open floor
     obstacles: []

@@ -224,7 +224,8 @@ class PlantConfig(_Model):
     friction_iterations: Annotated[int, Field(ge=1)] = 4
     load_transfer: bool = False
     encoder_noise_counts: NonNegFloat = 0.0
-    initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    initial_pose: tuple[float, float, float] = Field(
+        default=(0.0, 0.0, 0.0), description="start pose in the world: [x_m, y_m, heading_deg]")
     arena: ArenaConfig = ArenaConfig()
 
 

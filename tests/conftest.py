@@ -1,0 +1,73 @@
+"""Shared pytest fixtures for holocart."""
+
+from __future__ import annotations
+
+import os
+import socket
+
+import pytest
+
+# --------------------------------------------------------------------------
+# Real SocketCAN (vcan0)
+#
+# Tests that need a real SocketCAN interface take the ``vcan_channel``
+# fixture and are marked ``vcan`` automatically.  ``tests/run.sh`` runs them
+# with ``-m vcan`` on a native vcan0 or inside User-Mode Linux
+# (``.ci/uml-vcan``) and sets HOLOCART_REQUIRE_VCAN=1 there, so that a
+# missing interface fails the run instead of skipping silently.
+
+VCAN_CHANNEL = "vcan0"
+_IFF_UP = 0x1
+
+
+def vcan_required() -> bool:
+    """True when a missing vcan must fail the test (HOLOCART_REQUIRE_VCAN=1)."""
+    return os.environ.get("HOLOCART_REQUIRE_VCAN", "") == "1"
+
+
+def vcan_missing_reason(channel: str = VCAN_CHANNEL) -> str | None:
+    """None if ``channel`` exists and is up, else why it can't be used."""
+    try:
+        socket.if_nametoindex(channel)
+    except OSError:
+        return f"no {channel} network interface"
+    try:
+        with open(f"/sys/class/net/{channel}/flags") as f:
+            flags = int(f.read().strip(), 16)
+    except (OSError, ValueError):
+        return None  # exists; cannot tell whether it is up: let the test try
+    if not flags & _IFF_UP:
+        return f"{channel} is down (ip link set up {channel})"
+    if not hasattr(socket, "AF_CAN"):
+        return "this Python has no AF_CAN socket support"
+    return None
+
+
+def skip_or_fail(reason: str) -> None:
+    """Skip, or fail when HOLOCART_REQUIRE_VCAN=1 says vcan tests must run."""
+    if vcan_required():
+        pytest.fail(
+            f"{reason}, but HOLOCART_REQUIRE_VCAN=1 requires a real SocketCAN "
+            "vcan0 (tests/run.sh runs vcan tests inside User-Mode Linux via "
+            ".ci/uml-vcan)",
+            pytrace=False,
+        )
+    pytest.skip(f"{reason} (run tests/run.sh to get a vcan0 in User-Mode Linux)")
+
+
+@pytest.fixture
+def vcan_channel() -> str:
+    """Name of an up SocketCAN vcan interface ("vcan0"), else skip/fail."""
+    reason = vcan_missing_reason(VCAN_CHANNEL)
+    if reason is not None:
+        skip_or_fail(reason)
+    return VCAN_CHANNEL
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    # Runs before pytest's own -m selection, so `-m vcan` / `-m "not vcan"`
+    # see the added marker.
+    for item in items:
+        if "vcan_channel" in getattr(item, "fixturenames", ()) and item.get_closest_marker("vcan") is None:
+            item.add_marker(pytest.mark.vcan)
