@@ -7,6 +7,7 @@ Exit 0 when the config is valid, 2 with a one-line error otherwise.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -57,7 +58,7 @@ def report(cfg: RobotConfig) -> dict:
         "top_speed": {"vx_m_s": top["vx"], "vy_m_s": top["vy"], "wz_rad_s": top["wz"]},
         "worst_direction": {"angle_deg": math.degrees(dirs.worst_angle), "speed_m_s": dirs.worst_speed},
         "best_direction": {"angle_deg": math.degrees(dirs.best_angle), "speed_m_s": dirs.best_speed},
-        "bus_budget": budget.as_dict(),
+        "bus_budget": dataclasses.asdict(budget),
         "warnings": warnings,
     }
 
