@@ -484,9 +484,46 @@ def read_yaml(path: str | Path) -> tuple[Any, str]:
     return data, text
 
 
-def load_robot(path: str | Path) -> RobotConfig:
-    """Load and validate a robot YAML file into a frozen RobotConfig, or raise ConfigError."""
+def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...], source: str) -> dict:
+    """Apply `section.field=value` overrides (values parsed as YAML) to a loaded mapping.
+
+    Wheel fields are addressed by index: `wheels.0.radius_m=0.06`. The result is validated like
+    the file itself, so a bad override fails with the same one-line error.
+    """
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item}: expected PATH=VALUE, e.g. controller.loop_rate_hz=100")
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            raise ConfigError(f"--set {item}: the value is not valid YAML") from None
+        node: Any = data
+        parts = key.strip().split(".")
+        for depth, part in enumerate(parts[:-1]):
+            nxt = node[int(part)] if isinstance(node, list) and part.isdigit() and int(part) < len(node) \
+                else node.setdefault(part, {}) if isinstance(node, dict) else None
+            if not isinstance(nxt, (dict, list)):
+                raise ConfigError(f"--set {item}: {'.'.join(parts[:depth + 1])} is not a section of {source}")
+            node = nxt
+        last = parts[-1]
+        if isinstance(node, list):
+            if not (last.isdigit() and int(last) < len(node)):
+                raise ConfigError(f"--set {item}: no item {last} in {'.'.join(parts[:-1])}")
+            node[int(last)] = value
+        else:
+            node[last] = value
+    return data
+
+
+def load_robot(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> RobotConfig:
+    """Load and validate a robot YAML file into a frozen RobotConfig, or raise ConfigError.
+
+    `overrides` are `section.field=value` strings applied before validation (the CLI's --set).
+    """
     data, text = read_yaml(path)
+    if overrides:
+        data = apply_overrides(data, overrides, str(path))
     cfg = validate(RobotConfig, data, str(path), text)
     _check_budget(cfg, str(path), text)
     return cfg

@@ -1,0 +1,326 @@
+"""One fixed-rate scheduler for every task of a run: nodes, periodic work, the plant.
+
+Deadlines are an integer-nanosecond grid per task, `phase + k * period`, so they never drift and
+tasks whose grids meet (1 kHz and 500 Hz every 2 ms) are due at *exactly* the same instant.
+
+Order. Tasks due at the same instant run in registration order. That is the hook for the bench:
+it registers the plant step first, then the drivers, then the controller, so at every instant
+physics advances, the drivers read encoders and send feedback, and the controller sees that
+feedback in the same instant (a frame sent earlier in an instant is received by a node that
+polls later in it).
+
+Clocks. Under a `SimClock` the scheduler jumps the clock to each next deadline (lockstep, as fast
+as the CPU allows, deterministic). Under a `RealClock` it sleeps/spins to the deadline.
+
+Overruns, one definition for both clocks: a tick is an overrun when the clock, read after the
+tick, is past the task's next deadline. Under a RealClock that is a tick that ran too long (or
+was preempted). Under a SimClock time stands still during a tick, so overruns happen only when a
+task models its own execution time by advancing the clock (`SimClock.advance`); lockstep runs
+are therefore deterministic. The missed slots are skipped (no burst of catch-up ticks) and
+counted in `skipped`. Separately, `cpu_overruns` counts ticks whose measured execution time
+(wall time spent inside the task, `perf_counter_ns`) exceeded the period: informational, machine
+dependent, never changes the schedule; it is how a lockstep run tells you that the same firmware
+would not keep up in real time.
+
+Periods are rounded to whole nanoseconds (1/3000 s runs at 333_333 ns: 0.33 ns/tick slow, 1 ms per
+~3000 s); every rate whose period is a whole number of ns (any rate dividing 1 GHz) is exact.
+
+Lateness = clock at tick start - deadline (0 in lockstep unless a task advanced the clock); the
+last `samples` values per task are kept for p50/p99/p99.9; max and totals cover the whole run.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import math
+import time
+from array import array
+from typing import Callable
+
+from .clock import Clock, to_ns
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Scheduler", "Task"]
+
+_NS = 1_000_000_000
+
+
+class Task:
+    """One scheduled task and its statistics."""
+
+    __slots__ = ("name", "period_ns", "phase_ns", "fn", "index", "k", "deadline_ns", "enabled",
+                 "on_overrun", "ticks", "overruns", "skipped", "cpu_overruns", "errors",
+                 "exec_ns_total", "exec_ns_max", "late_ns_max", "_late", "_late_n",
+                 "cpu_ns_total", "cpu_ns_max", "cpu_measured")
+
+    def __init__(self, name: str, period_ns: int, phase_ns: int, fn: Callable[[float], object],
+                 index: int, on_overrun: Callable[[int], None] | None, samples: int):
+        self.name = name
+        self.period_ns = period_ns
+        self.phase_ns = phase_ns
+        self.fn = fn
+        self.index = index
+        self.k = 0
+        self.deadline_ns = phase_ns
+        self.enabled = True
+        self.on_overrun = on_overrun
+        self.ticks = 0
+        self.overruns = 0
+        self.skipped = 0
+        self.cpu_overruns = 0
+        self.errors = 0
+        self.exec_ns_total = 0
+        self.exec_ns_max = 0
+        self.late_ns_max = 0
+        self.cpu_ns_total = 0
+        self.cpu_ns_max = 0
+        self.cpu_measured = False
+        self._late = array("q", bytes(8 * samples))  # ring of the last `samples` lateness values
+        self._late_n = 0
+
+    @property
+    def period_s(self) -> float:
+        return self.period_ns / _NS
+
+    def lateness_us(self) -> list[float]:
+        """The kept lateness samples (us), oldest first."""
+        n = len(self._late)
+        if self._late_n <= n:
+            vals = self._late[: self._late_n]
+        else:
+            i = self._late_n % n
+            vals = self._late[i:] + self._late[:i]
+        return [v / 1000.0 for v in vals]
+
+    def stats(self) -> dict:
+        lat = sorted(self.lateness_us())
+
+        def q(p: float) -> float:
+            if not lat:
+                return 0.0
+            return lat[min(len(lat) - 1, int(math.floor(p * len(lat))))]
+
+        ticks = self.ticks
+        return {
+            "period_s": self.period_s,
+            "ticks": ticks,
+            "overruns": self.overruns,
+            "skipped": self.skipped,
+            "cpu_overruns": self.cpu_overruns,
+            "errors": self.errors,
+            "exec_us_mean": self.exec_ns_total / ticks / 1000.0 if ticks else 0.0,
+            "exec_us_max": self.exec_ns_max / 1000.0,
+            "exec_us_total": self.exec_ns_total / 1000.0,
+            # thread CPU time (Scheduler(cpu_time=True) only; None otherwise)
+            "cpu_us_mean": (self.cpu_ns_total / ticks / 1000.0 if ticks else 0.0) if self.cpu_measured else None,
+            "cpu_us_max": self.cpu_ns_max / 1000.0 if self.cpu_measured else None,
+            "late_us_p50": q(0.5),
+            "late_us_p99": q(0.99),
+            "late_us_p999": q(0.999),
+            "late_us_max": self.late_ns_max / 1000.0,
+            "late_samples": len(lat),
+        }
+
+
+class Scheduler:
+    """Runs fixed-rate tasks under one clock (SimClock: lockstep; RealClock: real time).
+
+    Tasks are `fn(now)` callables; `now` is the clock reading at the tick start, in seconds.
+    """
+
+    def __init__(self, clock: Clock, samples: int = 65536, catch_exceptions: bool = False,
+                 cpu_time: bool = False):
+        """samples: lateness values kept per task for the percentiles.
+
+        cpu_time: also measure each tick's thread CPU time (time.thread_time_ns, ~0.3 us per
+        read here) next to its wall-clock execution time; in real time the difference is time
+        spent preempted.
+
+        catch_exceptions: False (default) lets an exception from a task propagate out of
+        run_until (a bug in a test or the bench should fail loudly). True counts it in the task's
+        `errors` and keeps running, as a long real-time run may prefer. Firmware nodes never
+        raise from tick by design either way.
+        """
+        if samples < 1:
+            raise ValueError(f"samples must be >= 1, got {samples}")
+        self.clock = clock
+        self.samples = samples
+        self.catch_exceptions = catch_exceptions
+        self.cpu_time = bool(cpu_time)
+        self.tasks: list[Task] = []
+        self._by_name: dict[str, Task] = {}
+        self._heap: list[tuple[int, int, Task]] = []
+        self._stop = False
+        self._running = False
+        self._start_ns = clock.now_ns()
+
+    # --- registration -----------------------------------------------------------------------------
+    def add(self, name: str, period_s: float, fn: Callable[[float], object], phase_s: float = 0.0,
+            on_overrun: Callable[[int], None] | None = None) -> Task:
+        """Run fn(now) every period_s from the first grid point phase_s + k*period_s >= now.
+
+        phase_s is measured from the clock's epoch (0), so two tasks with the same phase meet
+        whatever the time of registration. on_overrun(n) is called after a tick that overran
+        (n = 1 per overrun) so a node can report its own overruns on the bus.
+        """
+        if name in self._by_name:
+            raise ValueError(f"task name {name!r} is already registered")
+        if not (period_s > 0.0 and math.isfinite(period_s)):
+            raise ValueError(f"task {name!r}: period_s must be a finite number > 0, got {period_s}")
+        period_ns = to_ns(period_s)
+        if period_ns < 1:
+            raise ValueError(f"task {name!r}: period_s {period_s} is below 1 ns")
+        if not (phase_s >= 0.0 and math.isfinite(phase_s)):
+            raise ValueError(f"task {name!r}: phase_s must be a finite number >= 0, got {phase_s}")
+        if not callable(fn):
+            raise TypeError(f"task {name!r}: fn must be callable, got {type(fn).__name__}")
+        task = Task(name, period_ns, to_ns(phase_s), fn, len(self.tasks), on_overrun, self.samples)
+        task.cpu_measured = self.cpu_time
+        now = self.clock.now_ns()
+        if now > task.phase_ns:  # registered late: start at the first grid point not in the past
+            task.k = -(-(now - task.phase_ns) // period_ns)
+            task.deadline_ns = task.phase_ns + task.k * period_ns
+        self.tasks.append(task)
+        self._by_name[name] = task
+        heapq.heappush(self._heap, (task.deadline_ns, task.index, task))
+        return task
+
+    def add_node(self, node, period_s: float, phase_s: float = 0.0, name: str | None = None) -> Task:
+        """A firmware node: each tick is node.poll(now) then node.tick(now).
+
+        If the node has `note_overrun(n)`, it is told about its overruns (the controller reports
+        them in ControllerState).
+        """
+        poll = node.poll
+        tick = node.tick
+
+        def run(now: float) -> None:
+            poll(now)
+            tick(now)
+
+        return self.add(name or node.name, period_s, run, phase_s,
+                        on_overrun=getattr(node, "note_overrun", None))
+
+    def task(self, name: str) -> Task:
+        return self._by_name[name]
+
+    def set_enabled(self, name: str, enabled: bool) -> None:
+        """Pause or resume a task (its slots keep passing while paused; e.g. a driver going
+        silent in a test). Paused slots are not ticks, overruns or skips."""
+        self._by_name[name].enabled = bool(enabled)
+
+    # --- running ----------------------------------------------------------------------------------
+    def now(self) -> float:
+        return self.clock.now()
+
+    def stop(self) -> None:
+        """Make run_until return after the tick in progress (callable from a task or a signal
+        handler)."""
+        self._stop = True
+
+    def next_deadline(self) -> float:
+        """Seconds of the earliest pending deadline (inf with no tasks)."""
+        return self._heap[0][0] / _NS if self._heap else math.inf
+
+    def run_for(self, dt_s: float) -> None:
+        """run_until(now + dt_s)."""
+        self.run_until(self.clock.now() + dt_s)
+
+    def run_until(self, t_end_s: float) -> None:
+        """Run every tick with a deadline <= t_end_s, then wait (sim: jump) to t_end_s.
+
+        Returns early after stop(). t_end_s = inf runs until stop().
+        """
+        if self._running:
+            raise RuntimeError("Scheduler.run_until is not reentrant")
+        end_ns = None if math.isinf(t_end_s) else to_ns(t_end_s)
+        if end_ns is None and not self.tasks:
+            raise ValueError("run_until(inf) with no tasks would never return")
+        self._stop = False
+        self._running = True
+        clock = self.clock
+        heap = self._heap
+        now_ns = clock.now_ns
+        perf = time.perf_counter_ns
+        cpu = time.thread_time_ns if self.cpu_time else None
+        catch = self.catch_exceptions
+        try:
+            while heap and not self._stop:
+                deadline, _, task = heap[0]
+                if end_ns is not None and deadline > end_ns:
+                    break
+                clock.sleep_until_ns(deadline)
+                heapq.heappop(heap)
+                if task.enabled:
+                    start = now_ns()
+                    late = start - deadline
+                    ring = task._late
+                    ring[task._late_n % len(ring)] = late
+                    task._late_n += 1
+                    if late > task.late_ns_max:
+                        task.late_ns_max = late
+                    if cpu is not None:
+                        u0 = cpu()
+                    c0 = perf()
+                    if catch:
+                        try:
+                            task.fn(start / _NS)
+                        except Exception:
+                            task.errors += 1
+                            log.exception("task %s raised", task.name)
+                    else:
+                        try:
+                            task.fn(start / _NS)
+                        except BaseException:  # keep the task on its grid, then let it propagate
+                            task.k += 1
+                            task.deadline_ns = task.phase_ns + task.k * task.period_ns
+                            heapq.heappush(heap, (task.deadline_ns, task.index, task))
+                            raise
+                    c1 = perf()
+                    if cpu is not None:
+                        u = cpu() - u0
+                        task.cpu_ns_total += u
+                        if u > task.cpu_ns_max:
+                            task.cpu_ns_max = u
+                    end = now_ns()
+                    ex = c1 - c0
+                    task.ticks += 1
+                    task.exec_ns_total += ex
+                    if ex > task.exec_ns_max:
+                        task.exec_ns_max = ex
+                    if ex > task.period_ns:
+                        task.cpu_overruns += 1
+                    task.k += 1
+                    nxt = task.phase_ns + task.k * task.period_ns
+                    if end > nxt:  # overran its next deadline: count it, skip the missed slots
+                        task.overruns += 1
+                        missed = -(-(end - nxt) // task.period_ns)  # slots with deadline < end
+                        task.skipped += missed
+                        task.k += missed
+                        nxt = task.phase_ns + task.k * task.period_ns
+                        if task.on_overrun is not None:
+                            task.on_overrun(1)
+                else:
+                    task.k += 1
+                    nxt = task.phase_ns + task.k * task.period_ns
+                    cur = now_ns()
+                    if cur > nxt:  # keep a paused task's slots on the grid, never in the past
+                        task.k += -(-(cur - nxt) // task.period_ns)
+                        nxt = task.phase_ns + task.k * task.period_ns
+                task.deadline_ns = nxt
+                heapq.heappush(heap, (nxt, task.index, task))
+            if end_ns is not None and not self._stop:
+                clock.sleep_until_ns(end_ns)
+        finally:
+            self._running = False
+
+    # --- statistics -------------------------------------------------------------------------------
+    def stats(self) -> dict:
+        """Plain dict: clock kind, elapsed time and per-task statistics (see Task.stats)."""
+        return {
+            "clock": "sim" if self.clock.simulated else "real",
+            "now_s": self.clock.now(),
+            "tasks": {t.name: t.stats() for t in self.tasks},
+        }
