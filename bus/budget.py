@@ -1,0 +1,152 @@
+"""Static bus budget of a robot config: frame rates times exact frame lengths, from the DBC.
+
+Which frames a robot sends, and how often, is read from the DBC's attributes (see the comment at
+the top of bus/holocart.dbc): ``HcRate`` names the config field holding a message's rate in Hz
+(event frames have none and are not budgeted), ``HcIndex`` says how many instances the robot
+sends (one, one per wheel node id, or one per wheel pair), and ``HcProtocol`` ties the setpoint
+frames to ``bus.protocol.setpoints``. For every message kind the best case is the unstuffed frame
+length and the worst case the maximum-stuffing bound for its DLC (``bus.bits.stuffed_bounds``).
+
+``firmware.config.load_robot`` rejects configs whose worst case exceeds 100 %; above
+:data:`WARN_PCT` the budget carries a warning (``holocart check`` prints it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from bus.bits import stuffed_bounds
+
+#: worst-case load above which a budget warns (the design limit of the reference robot)
+WARN_PCT = 70.0
+
+
+@dataclass(frozen=True)
+class BudgetRow:
+    """One message kind (e.g. all DriverFeedback_<n> frames the robot sends)."""
+
+    name: str                   # message kind, e.g. 'DriverFeedback'
+    messages: tuple[str, ...]   # the DBC messages sent, e.g. ('DriverFeedback_1', ...)
+    ids: tuple[int, ...]
+    rate_hz: float              # per message
+    rate_source: str            # config field the rate comes from
+    frames_per_s: float         # all messages of the kind together
+    dlc: int
+    best_bits: int              # per frame: unstuffed
+    worst_bits: int             # per frame: maximum stuffing
+    best_pct: float             # share of the bus, best case
+    worst_pct: float            # share of the bus, worst case
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Bus load of a config at its bitrate, per message kind and in total."""
+
+    bitrate: int
+    setpoints: str
+    rows: tuple[BudgetRow, ...]
+    frames_per_s: float
+    best_bits_per_s: float
+    worst_bits_per_s: float
+    best_pct: float
+    worst_pct: float
+    warning: str | None
+    events: tuple[str, ...]     # event-driven message kinds, not in the budget
+
+    def row(self, name: str) -> BudgetRow:
+        for r in self.rows:
+            if r.name == name:
+                return r
+        raise KeyError(name)
+
+
+def _config_value(cfg: Any, path: str) -> float:
+    obj = cfg
+    for part in path.split("."):
+        obj = getattr(obj, part)
+    return float(obj)
+
+
+def static_budget(cfg: Any, proto: Any = None) -> Budget:
+    """The static bus budget of a RobotConfig (rates from the config, frames from the DBC)."""
+    if proto is None:
+        from bus.codec import protocol
+
+        proto = protocol()
+    node_ids = {w.node_id for w in cfg.wheels}
+    n_wheels = len(cfg.wheels)
+    setpoints = cfg.bus.protocol.setpoints
+    bitrate = int(cfg.bus.bitrate)
+    kinds: dict[str, list] = {}
+    events: list[str] = []
+    for c in proto:
+        a = c.attributes
+        if a.get("HcProtocol", "any") not in ("any", setpoints):
+            continue
+        index = a.get("HcIndex", "none")
+        if index == "node" and c.index not in node_ids:
+            continue
+        if index == "wheel_group" and not (c.index is not None and 2 * c.index < n_wheels):
+            continue
+        source = a.get("HcRate", "") or ""
+        if not source:
+            if c.kind not in events:
+                events.append(c.kind)
+            continue
+        kinds.setdefault(c.kind, []).append((c, source))
+    rows = []
+    for kind, items in kinds.items():
+        sources = {s for _, s in items}
+        dlcs = {c.length for c, _ in items}
+        if len(sources) != 1 or len(dlcs) != 1:
+            raise ValueError(f"DBC: messages of kind {kind} differ in HcRate or DLC")
+        source = sources.pop()
+        dlc = dlcs.pop()
+        rate = _config_value(cfg, source)
+        best, worst = stuffed_bounds(dlc, extended=any(c.is_extended_id for c, _ in items))
+        fps = rate * len(items)
+        rows.append(BudgetRow(
+            name=kind, messages=tuple(c.name for c, _ in items), ids=tuple(c.frame_id for c, _ in items),
+            rate_hz=rate, rate_source=source, frames_per_s=fps, dlc=dlc, best_bits=best, worst_bits=worst,
+            best_pct=100.0 * fps * best / bitrate, worst_pct=100.0 * fps * worst / bitrate))
+    rows.sort(key=lambda r: min(r.ids))
+    best_bps = sum(r.frames_per_s * r.best_bits for r in rows)
+    worst_bps = sum(r.frames_per_s * r.worst_bits for r in rows)
+    best_pct = 100.0 * best_bps / bitrate
+    worst_pct = 100.0 * worst_bps / bitrate
+    warning = None
+    if worst_pct > WARN_PCT:
+        warning = (f"worst-case bus load {worst_pct:.1f} % exceeds {WARN_PCT:.0f} % at {bitrate} bit/s: "
+                   f"little headroom for retransmissions and events; lower loop or feedback rates"
+                   + (", or use packed setpoints" if setpoints == "per_wheel" else ""))
+    return Budget(bitrate=bitrate, setpoints=setpoints, rows=tuple(rows),
+                  frames_per_s=sum(r.frames_per_s for r in rows), best_bits_per_s=best_bps,
+                  worst_bits_per_s=worst_bps, best_pct=best_pct, worst_pct=worst_pct,
+                  warning=warning, events=tuple(events))
+
+
+def format_budget(budget: Budget) -> str:
+    """The budget as a text table (``holocart check`` prints it)."""
+    head = ("message", "frames", "rate Hz", "frames/s", "DLC", "bits best..worst", "load best..worst %")
+    lines = []
+    for r in budget.rows:
+        lines.append((r.name, str(len(r.messages)), f"{r.rate_hz:g}", f"{r.frames_per_s:g}", str(r.dlc),
+                      f"{r.best_bits}..{r.worst_bits}", f"{r.best_pct:.2f}..{r.worst_pct:.2f}"))
+    total = ("total", str(sum(len(r.messages) for r in budget.rows)), "", f"{budget.frames_per_s:g}", "",
+             "", f"{budget.best_pct:.2f}..{budget.worst_pct:.2f}")
+    widths = [max(len(x[i]) for x in [head, total, *lines]) for i in range(len(head))]
+
+    def fmt(row):
+        cells = [row[0].ljust(widths[0])] + [c.rjust(w) for c, w in zip(row[1:], widths[1:])]
+        return "  ".join(cells).rstrip()
+
+    out = [f"bus budget at {budget.bitrate} bit/s, setpoints {budget.setpoints}:", fmt(head),
+           "  ".join("-" * w for w in widths)]
+    out += [fmt(x) for x in lines]
+    out.append(fmt(total))
+    if budget.events:
+        out.append(f"event frames (not budgeted): {', '.join(budget.events)}")
+    if budget.warning:
+        out.append(f"warning: {budget.warning}")
+    return "\n".join(out)
