@@ -16,4 +16,7 @@ wheels:
   - {name: w5, position_m: [0.125, -0.216506], rolling_direction_deg: 30,  radius_m: 0.04, node_id: 6,
      motor: {gear_ratio: 20.0}}
 controller:
+  # six drivers' feedback plus three packed setpoint frames per tick: at 1 kHz the worst case
+  # would be 85 % of 1 Mbit/s, so this robot's loop runs at 500 Hz (61 %)
+  loop_rate_hz: 500
   max_wheel_speed_rad_s: 30.0

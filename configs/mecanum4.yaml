@@ -48,11 +48,13 @@ controller:
 
 drivers:
   loop_rate_hz: 1000
-  velocity_kp_nm_s_per_rad: 0.25
+  velocity_kp_nm_s_per_rad: 0.5 
   velocity_ki_nm_per_rad: 5.0
   speed_filter_hz: 150          # first-order filter on the differenced encoder speed
   watchdog_timeout_s: 0.1       # no setpoint for this long: ramp to zero and disable
-  watchdog_ramp_rad_s2: 200.0
+  stop_ramp_rad_s2: 200.0       # braking ramp after a watchdog timeout or an e-stop
+  estop_mode: ramp              # ramp: brake along the stop ramp, then torque off (stop category 1)
+                                # coast: torque off at once (category 0)
   # max_speed_rad_s: omitted -> the motor's free speed; faster commands latch a range fault
   overcurrent_time_s: 1.0       # current held at the limit this long latches over-current
   encoder_loss_time_s: 0.2      # driven hard with no count change this long latches encoder loss

@@ -147,11 +147,12 @@ class DriversConfig(_Model):
     """Motor drivers (one per wheel): velocity loop, watchdog, fault thresholds, transmit rates."""
 
     loop_rate_hz: PosFloat = 1000.0
-    velocity_kp_nm_s_per_rad: NonNegFloat = 0.25
+    velocity_kp_nm_s_per_rad: NonNegFloat = 0.5
     velocity_ki_nm_per_rad: NonNegFloat = 5.0
     speed_filter_hz: PosFloat = 150.0
     watchdog_timeout_s: PosFloat = 0.1
-    watchdog_ramp_rad_s2: PosFloat = 200.0
+    stop_ramp_rad_s2: PosFloat = 200.0
+    estop_mode: Literal["ramp", "coast"] = "ramp"
     max_speed_rad_s: PosFloat | None = None
     overcurrent_time_s: PosFloat = 1.0
     encoder_loss_time_s: PosFloat = 0.2

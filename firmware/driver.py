@@ -17,14 +17,17 @@ axis states IDLE / CLOSED_LOOP_CONTROL and the CiA 402 power states)::
 
 - FAULT is left only by CLEAR_ERRORS (→ DISABLED, every error bit cleared); ENABLE there is
   refused (counted in `refused_commands`). In FAULT and DISABLED the commanded current is 0.
-- EStop latches FAULT and writes zero current to the port inside the receive handler.
+- EStop latches FAULT at once (inside the receive handler). With `drivers.estop_mode: ramp`
+  (default, a category-1 stop) an ENABLED driver then brakes along `stop_ramp_rad_s2` and
+  takes the torque off at zero speed, still in FAULT; with `coast` (category 0) the current goes
+  to zero at once. Every other fault removes the current at once.
 - The watchdog is fed by every frame addressed to this node: its packed setpoint group frame,
   its per-wheel setpoint frame, a DriverCommand for its node id or for all nodes. When it
   expires in ENABLED (watchdog bit set at once) the velocity target ramps from the estimated
-  speed to zero at `watchdog_ramp_rad_s2`: the setpoint's feed-forward is dropped and the
+  speed to zero at `stop_ramp_rad_s2`: the setpoint's feed-forward is dropped and the
   ramp's own is applied (wheel + reflected rotor inertia × ramp, like ODrive's
   `inertia * input_vel_accel`). Once the target is zero and the estimate within two counts per
-  tick of zero (or after STOP_HOLD_MAX_S), the driver disables itself, keeping the watchdog bit
+  tick of zero for STOP_SETTLE_S (or after STOP_HOLD_MAX_S), the driver disables itself, keeping the watchdog bit
   until the next ENABLE / CLEAR_ERRORS. Frames arriving during the ramp do not
   cancel it (only ENABLE does): a link that dropped out once is not trusted mid-stop.
 - `drivers.auto_enable`: a valid setpoint arriving while DISABLED closes the loop. An explicit
@@ -77,7 +80,7 @@ from firmware.node import Node, Periodic
 log = logging.getLogger(__name__)
 
 __all__ = ["MotorDriver", "DriverTelemetry", "ERROR_KEYWORDS", "parse_error_bits", "OVERCURRENT_FRACTION",
-           "DRIVEN_HARD_FRACTION", "CURRENT_SHORTFALL_FRACTION", "STOP_HOLD_MAX_S", "MAX_DT_PERIODS"]
+           "DRIVEN_HARD_FRACTION", "CURRENT_SHORTFALL_FRACTION", "STOP_HOLD_MAX_S", "STOP_SETTLE_S", "MAX_DT_PERIODS"]
 
 #: |measured current| at or above this fraction of the limit counts as "at the limit"
 #: (a current sensor and a current loop never sit exactly on the number).
@@ -87,7 +90,11 @@ DRIVEN_HARD_FRACTION = 0.5
 #: measured below (1 - this) × commanded = the supply cannot push the command: back-EMF, rotor turning.
 CURRENT_SHORTFALL_FRACTION = 0.25
 #: after a watchdog ramp reaches zero, wait at most this long for the wheel to stop before disabling.
-STOP_HOLD_MAX_S = 0.05
+STOP_HOLD_MAX_S = 1.0
+#: ... and the wheel must have been within the zero band this long: the chassis may still carry
+#: momentum that spins a wheel up again once its torque is off (a diagonal on Mecanum turns only
+#: two of the four wheels), so every wheel holds zero until the robot is really at rest.
+STOP_SETTLE_S = 0.1
 #: the integrator and the stop ramp never take a step longer than this many nominal periods
 #: (a real-time hiccup must not dump a large integral step into the motor); the speed estimate
 #: and the fault timers use the true interval.
@@ -254,7 +261,7 @@ class MotorDriver(Node):
         self.period_s = 1.0 / d.loop_rate_hz
         self._max_dt = MAX_DT_PERIODS * self.period_s
         self._wd_timeout = float(d.watchdog_timeout_s)
-        self._wd_ramp = float(d.watchdog_ramp_rad_s2)
+        self._wd_ramp = float(d.stop_ramp_rad_s2)
         #: torque feed-forward of the stop ramp: the wheel's own inertia times the ramp (ODrive's
         #: `inertia * input_vel_accel`); the chassis' share is left to the PI
         self._ramp_ff = motor.inertia_at_wheel_kgm2 * self._wd_ramp
@@ -292,7 +299,10 @@ class MotorDriver(Node):
         self._target = 0.0              # what the loop follows (the ramp while stopping)
         self._wd_fed = -math.inf
         self._stopping = False
+        self._quick_stop = False        # e-stop in ramp mode: braking along the stop ramp in FAULT
+        self._estop_ramp = d.estop_mode == "ramp"
         self._stop_zero_since = -1.0
+        self._still_since = -1.0
         self._oc_since = -1.0           # -1: condition not present
         self._enc_since = -1.0
         self.refused_commands = 0
@@ -348,12 +358,36 @@ class MotorDriver(Node):
             self._oc_since = self._enc_since = -1.0
             if self._state == self.FAULT:
                 self._state = self.DISABLED
+                self._quick_stop = False        # an e-stop ramp in progress ends: torque off
+                self._integ = self._i_cmd = 0.0
+                self.port.set_current(0.0)
                 log.info("%s: errors cleared, DISABLED", self.name)
         else:
             self.rejected["bad_command"] += 1
 
     def _on_estop(self, _values: tuple, _t: float) -> None:
+        ramp = self._estop_ramp and self._state == self.ENABLED
         self._latch(self._E_ESTOP, self._now)
+        if ramp:  # category 1 stop: brake along the stop ramp, then torque off (still FAULT)
+            self._quick_stop = True
+            self._target = self._speed
+            self._stop_zero_since = self._still_since = -1.0
+
+    def _ramp(self, dt: float) -> tuple[float, float]:
+        """One step of the stop ramp: the target moves to zero at the ramp rate; (target, ff)."""
+        step = self._wd_ramp * dt
+        t = self._target
+        end = step + self._ramp_lead
+        if t > end:
+            t -= step
+            ff = -self._ramp_ff
+        elif t < -end:
+            t += step
+            ff = self._ramp_ff
+        else:
+            t = ff = 0.0
+        self._target = t
+        return t, ff
 
     # ============================================================================================
     # transitions
@@ -389,6 +423,7 @@ class MotorDriver(Node):
         self._error |= mask
         self._state = self.FAULT
         self._stopping = False
+        self._quick_stop = False
         self._integ = 0.0
         self._i_cmd = 0.0
         self._cmd_speed = self._cmd_torque = 0.0
@@ -451,37 +486,37 @@ class MotorDriver(Node):
 
         # 3. watchdog and target; 4. velocity PI with feed-forward and anti-windup
         i_cmd = 0.0
-        if state == self.ENABLED:
-            if not self._stopping and now - self._wd_fed > self._wd_timeout:
+        if state == self.ENABLED or self._quick_stop:
+            if state == self.ENABLED and not self._stopping and now - self._wd_fed > self._wd_timeout:
                 self._stopping = True
                 self._error |= self._E_WD
                 self._target = self._speed
-                self._stop_zero_since = -1.0
+                self._stop_zero_since = self._still_since = -1.0
                 log.warning("%s: watchdog expired at t=%.6f, stopping", self.name, now)
-            if self._stopping:
-                step = self._wd_ramp * dt
-                t = self._target
-                end = step + self._ramp_lead
-                if t > end:
-                    t -= step
-                    ff = -self._ramp_ff
-                elif t < -end:
-                    t += step
-                    ff = self._ramp_ff
-                else:
-                    t = ff = 0.0
-                self._target = t
+            run_loop = True
+            if self._stopping or self._quick_stop:
+                t, ff = self._ramp(dt)
                 if t == 0.0:
                     if self._stop_zero_since < 0.0:
                         self._stop_zero_since = now
-                    if abs(self._speed) <= self._zero_band or now - self._stop_zero_since >= STOP_HOLD_MAX_S:
-                        self._disable()
-                        state = self.DISABLED
+                    if abs(self._speed) > self._zero_band:
+                        self._still_since = -1.0
+                    elif self._still_since < 0.0:
+                        self._still_since = now
+                    if ((self._still_since >= 0.0 and now - self._still_since >= STOP_SETTLE_S - 1e-9)
+                            or now - self._stop_zero_since >= STOP_HOLD_MAX_S):
+                        run_loop = False
+                        if self._quick_stop:   # e-stop ramp done: torque off, stay in FAULT
+                            self._quick_stop = False
+                            self._integ = 0.0
+                        else:
+                            self._disable()
+                            state = self.DISABLED
             else:
                 t = self._cmd_speed
                 ff = self._cmd_torque
                 self._target = t
-            if state == self.ENABLED:
+            if run_loop:
                 err = t - self._speed
                 integ = self._integ
                 tmax = self.torque_limit_nm
@@ -552,6 +587,11 @@ class MotorDriver(Node):
     def stopping(self) -> bool:
         """True during the watchdog ramp-down."""
         return self._stopping
+
+    @property
+    def quick_stopping(self) -> bool:
+        """True while braking after an e-stop (estop_mode: ramp): FAULT, but torque still on."""
+        return self._quick_stop
 
     @property
     def setpoint_speed_rad_s(self) -> float:

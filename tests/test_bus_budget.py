@@ -76,13 +76,13 @@ def test_per_wheel_at_1khz_warns_between_70_and_100(tmp_path):
 
 
 def test_per_wheel_over_100_percent_is_rejected_in_one_line(tmp_path):
-    path = _variant(tmp_path, "hex6", bus__protocol={"setpoints": "per_wheel"})
+    path = _variant(tmp_path, "hex6", bus__protocol={"setpoints": "per_wheel"}, controller__loop_rate_hz=1000)
     with pytest.raises(ConfigError) as exc:
         load_robot(path)
     msg = str(exc.value)
     assert "\n" not in msg and "worst-case load" in msg and "> 100 %" in msg and str(path) in msg
     # and the same robot with packed setpoints loads (with a warning)
-    cfg = load_robot(_variant(tmp_path, "hex6"))
+    cfg = load_robot(_variant(tmp_path, "hex6", controller__loop_rate_hz=1000))
     assert 70 < static_budget(cfg).worst_pct < 100
 
 

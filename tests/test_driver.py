@@ -15,7 +15,7 @@ import pytest
 
 from bus.codec import protocol
 from firmware.config import load_robot
-from firmware.driver import (CURRENT_SHORTFALL_FRACTION, DRIVEN_HARD_FRACTION, OVERCURRENT_FRACTION,
+from firmware.driver import (CURRENT_SHORTFALL_FRACTION, DRIVEN_HARD_FRACTION, OVERCURRENT_FRACTION, STOP_SETTLE_S,
                              MotorDriver, parse_error_bits)
 from fakes import FirstOrderMotor, RecordingBus
 
@@ -256,16 +256,17 @@ def test_after_the_last_setpoint_the_wheel_is_at_zero_and_the_driver_disabled_wi
     rig.enable(speed, settle_s=0.5)
     assert rig.motor.speed_rad_s == pytest.approx(speed, abs=0.1)
     t_last = rig.t
-    ramp_s = abs(speed) / D.watchdog_ramp_rad_s2
+    ramp_s = abs(speed) / D.stop_ramp_rad_s2
     # the driver holds the last setpoint until the watchdog expires ...
     rig.run(D.watchdog_timeout_s - 2 * DT)
     assert rig.drv.enabled and rig.drv.error == 0
     assert rig.motor.speed_rad_s == pytest.approx(speed, abs=0.1)
-    # ... then ramps down and disables itself within timeout + ramp time (+ 3 ticks of detection)
+    # ... then ramps down, holds zero until the wheel has been still for STOP_SETTLE_S, and
+    # disables itself: within timeout + ramp + settle time (+ 3 ticks of detection)
     trace = []
-    rig.run(ramp_s + 0.030, each=lambda r: trace.append((r.t, r.drv.state, r.motor.speed_rad_s)))
+    rig.run(ramp_s + STOP_SETTLE_S + 0.030, each=lambda r: trace.append((r.t, r.drv.state, r.motor.speed_rad_s)))
     t_dis, w_dis = next((t, w) for t, s, w in trace if s == rig.drv.DISABLED)
-    assert t_dis - t_last <= D.watchdog_timeout_s + ramp_s + 3 * DT
+    assert t_dis - t_last <= D.watchdog_timeout_s + ramp_s + STOP_SETTLE_S + 3 * DT
     assert abs(w_dis) < 0.2                                   # the wheel is stopped when it lets go
     assert rig.drv.state == rig.drv.DISABLED                  # disabled, not faulted
     assert rig.drv.errors == ("watchdog",)
@@ -274,9 +275,9 @@ def test_after_the_last_setpoint_the_wheel_is_at_zero_and_the_driver_disabled_wi
     # the wheel followed the ramp down (within 5 ms of ramp), never reversing
     for t, s, w in trace:
         if s == rig.drv.ENABLED:
-            ramp = max(0.0, abs(speed) - D.watchdog_ramp_rad_s2 * (t - t_last - D.watchdog_timeout_s))
-            assert abs(abs(w) - ramp) <= 0.005 * D.watchdog_ramp_rad_s2
-            assert w * speed > -0.2
+            ramp = max(0.0, abs(speed) - D.stop_ramp_rad_s2 * (t - t_last - D.watchdog_timeout_s))
+            assert abs(abs(w) - ramp) <= 0.005 * D.stop_ramp_rad_s2
+            assert -w * math.copysign(1.0, speed) < rig.drv.speed_resolution_rad_s  # no reversal beyond a count/tick
     fb = rig.feedback()[-1]
     assert fb["state"] == rig.drv.DISABLED and fb["error"] == rig.bit("watchdog")
 
@@ -312,7 +313,7 @@ def test_enable_without_setpoints_times_out(rig):
     rig.enable()
     t_en = rig.t
     t_off = rig.run_until(lambda r: not r.drv.enabled, 1.0)
-    assert D.watchdog_timeout_s < t_off - t_en <= D.watchdog_timeout_s + 3 * DT
+    assert D.watchdog_timeout_s < t_off - t_en <= D.watchdog_timeout_s + STOP_SETTLE_S + 3 * DT
     assert rig.drv.errors == ("watchdog",)
 
 
@@ -339,7 +340,7 @@ def test_a_setpoint_during_the_watchdog_ramp_does_not_cancel_the_stop(rig):
     rig.enable(20.0, settle_s=0.4)
     rig.run_until(lambda r: r.drv.stopping, 0.5)
     rig.run(0.03, speed=20.0)
-    assert rig.drv.stopping and rig.drv.target_speed_rad_s < 20.0 - D.watchdog_ramp_rad_s2 * 0.025
+    assert rig.drv.stopping and rig.drv.target_speed_rad_s < 20.0 - D.stop_ramp_rad_s2 * 0.025
     rig.run_until(lambda r: r.drv.state == r.drv.DISABLED, 0.3, speed=20.0)
 
 
@@ -354,7 +355,8 @@ def test_enable_during_the_watchdog_ramp_resumes_control(rig):
 
 
 # ========================================================================================== e-stop
-def test_estop_latches_fault_and_cuts_current_inside_the_receive_handler(rig):
+def test_estop_in_coast_mode_latches_fault_and_cuts_current_inside_the_receive_handler(make_rig):
+    rig = make_rig(config(estop_mode="coast"))
     rig.enable(10.0, settle_s=0.3)
     assert abs(rig.motor.commanded_a) > 0.0
     rig.estop()
@@ -363,6 +365,27 @@ def test_estop_latches_fault_and_cuts_current_inside_the_receive_handler(rig):
     assert rig.drv.errors == ("estop",)
     rig.run(0.2, speed=10.0)                    # setpoints keep coming: nothing moves
     assert rig.drv.faulted and rig.motor.commanded_a == 0.0 and rig.drv.current_command_a == 0.0
+    fb = rig.feedback()[-1]
+    assert fb["state"] == rig.drv.FAULT and fb["error"] == rig.bit("estop")
+
+
+def test_estop_in_ramp_mode_latches_at_once_brakes_along_the_ramp_then_cuts_torque(rig):
+    rig.enable(10.0, settle_s=0.3)
+    rig.estop()
+    rig.drv.poll(rig.t)                         # handler only: the latch is immediate
+    assert rig.drv.faulted and rig.drv.errors == ("estop",) and rig.drv.quick_stopping
+    ramp_s = 10.0 / D.stop_ramp_rad_s2
+    trace = []
+    rig.run(ramp_s + STOP_SETTLE_S + 0.05, speed=10.0,   # setpoints keep asking for speed
+            each=lambda r: trace.append((r.t, r.motor.speed_rad_s, r.drv.quick_stopping)))
+    t0 = trace[0][0]
+    for t, w, _ in trace:                       # braking, never pushed back up by the setpoints
+        assert w <= max(0.0, 10.0 - D.stop_ramp_rad_s2 * (t - t0)) + 0.005 * D.stop_ramp_rad_s2 + 0.1
+    assert abs(rig.motor.speed_rad_s) < 0.2
+    assert not rig.drv.quick_stopping and rig.drv.faulted
+    assert rig.motor.commanded_a == 0.0 and rig.drv.current_command_a == 0.0
+    t_off = next(t for t, _, q in trace if not q)
+    assert t_off - t0 <= ramp_s + STOP_SETTLE_S + 0.02
     fb = rig.feedback()[-1]
     assert fb["state"] == rig.drv.FAULT and fb["error"] == rig.bit("estop")
 

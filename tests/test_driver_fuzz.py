@@ -35,7 +35,9 @@ def _check_invariants(drv, motor, limit: float, known_bits: int) -> None:
     assert drv.error & ~known_bits == 0
     if drv.error & drv.latched_mask:
         assert s == drv.FAULT
-    if s != drv.ENABLED:
+    if drv.quick_stopping:  # braking after an e-stop: FAULT with only the e-stop bit latched
+        assert s == drv.FAULT and drv.errors == ("estop",)
+    elif s != drv.ENABLED:
         assert motor.commanded_a == 0.0 and drv.current_command_a == 0.0
     assert abs(motor.commanded_a) <= limit * (1 + 1e-12)
     assert math.isfinite(drv.speed_rad_s) and math.isfinite(drv.current_command_a)

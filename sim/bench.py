@@ -1,0 +1,320 @@
+"""The bench: one motion controller, one driver per wheel and the plant on one bus, running a scenario.
+
+Lockstep (default): a simulated clock and the lockstep bus, deterministic and faster than real
+time. Real time: the wall clock and a python-can bus from the config or `--bus` (virtual,
+socketcan:vcan0, ...). Either way every frame goes through python-can bus objects; the bench
+itself reads ground truth from the plant and firmware estimates from the nodes' telemetry
+attributes for the report, never feeding anything back into the firmware.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from bus.bits import frame_bits
+from bus.codec import protocol
+from bus.factory import open_bus
+from bus.faults import FaultInjector
+from firmware.clock import RealClock, SimClock
+from firmware.config import RobotConfig
+from firmware.controller import MotionController
+from firmware.driver import MotorDriver
+from firmware.scheduler import Scheduler
+from sim.host import ScenarioHost
+from sim.plant import Plant
+from sim.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+_bench_ids = itertools.count(1)
+
+LOAD_WINDOW_S = 0.1
+BUS_FAULTS = ("drop", "delay", "duplicate", "corrupt", "bus_off")
+
+
+class WireTap:
+    """Every frame on the bus, as seen by a passive listener: the log and the load figures."""
+
+    def __init__(self, bus: can.BusABC, bitrate: int):
+        self.bus = bus
+        self.bitrate = bitrate
+        self.frames: list[can.Message] = []
+        self.bits_total = 0
+        self._window: list[tuple[float, int]] = []
+        self._wstart = 0
+        self._wbits = 0
+        self.peak_pct = 0.0
+
+    def drain(self, now: float) -> None:
+        recv = self.bus.recv
+        while True:
+            msg = recv(0.0)
+            if msg is None:
+                break
+            self.frames.append(msg)
+            b = frame_bits(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_remote_frame,
+                           msg.dlc)
+            self.bits_total += b
+            self._window.append((now, b))
+            self._wbits += b
+        while self._wstart < len(self._window) and self._window[self._wstart][0] <= now - LOAD_WINDOW_S:
+            self._wbits -= self._window[self._wstart][1]
+            self._wstart += 1
+        if self._wstart > 4096:
+            del self._window[: self._wstart]
+            self._wstart = 0
+
+    def load_pct(self, now: float) -> float:
+        span = min(LOAD_WINDOW_S, now) if now > 0 else LOAD_WINDOW_S
+        pct = 100.0 * self._wbits / (self.bitrate * span) if span > 0 else 0.0
+        if now >= LOAD_WINDOW_S - 1e-9:
+            self.peak_pct = max(self.peak_pct, pct)
+        return pct
+
+
+@dataclass
+class RunResult:
+    """What a run produced: telemetry columns, frames on the wire, timings and counters."""
+
+    telemetry: dict
+    frames: list
+    wall_s: float
+    sim_s: float
+    event_times: list[float]
+    bus_bits: int
+    bus_load_peak_pct: float
+    scheduler_stats: dict
+    nodes: dict
+    start_pose: tuple[float, float, float]
+    overruns: int = 0
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else math.inf
+
+
+class Bench:
+    """Wires controller, drivers, plant, host and a wire tap over one bus and runs a scenario."""
+
+    def __init__(self, cfg: RobotConfig, scenario: Scenario, *, realtime: bool = False,
+                 bus_spec: str | None = None, seed: int = 0, duration_s: float | None = None,
+                 spin_s: float | None = None):
+        self.cfg = cfg
+        self.scenario = scenario
+        self.realtime = realtime
+        self.seed = seed
+        self.duration_s = duration_s if duration_s is not None else scenario.duration_s
+        self.proto = protocol()
+        if realtime:
+            self.clock = RealClock() if spin_s is None else RealClock(spin_s=spin_s)
+        else:
+            self.clock = SimClock()
+        # the config's channel name (so logs read like the real bus), unless another bench holds it
+        from bus.lockstep import get_channel
+
+        self.channel = cfg.bus.channel
+        if not realtime and get_channel(self.channel) is not None:
+            self.channel = f"{cfg.bus.channel}-{next(_bench_ids)}"
+        self.bus_spec = bus_spec
+        # Bus faults act where a real one would: on each node's transceiver. Wrapping costs a
+        # little per frame, so it is done only when the scenario schedules a bus fault.
+        self._bus_faults = any(e.do in BUS_FAULTS for e in scenario.events)
+        self.injectors: list[FaultInjector] = []
+        self._buses: list[can.BusABC] = []
+        self.plant = Plant(cfg, seed=seed)
+        n = len(cfg.wheels)
+        self.drivers = [MotorDriver(cfg, i, self._node_bus(f"driver{i}"), self.plant.ports[i]) for i in range(n)]
+        self.controller = MotionController(cfg, self._node_bus("controller"))
+        self.host = ScenarioHost(scenario, self._node_bus("host"), cfg.bus.protocol.command_rate_hz)
+        self.tap = WireTap(self._open("tap"), cfg.bus.bitrate)
+        self.silent: set[int] = set()
+        self._tel: dict[str, list] = {}
+        self.event_times: list[float] = []
+
+    # --- buses --------------------------------------------------------------------------------
+    def _open(self, name: str) -> can.BusABC:
+        if self.realtime:
+            bus = open_bus(self.cfg.bus, spec=self.bus_spec)
+        else:
+            bus = can.Bus(interface="lockstep", channel=self.channel, clock=self.clock.now,
+                          bitrate=self.cfg.bus.bitrate)
+        self._buses.append(bus)
+        return bus
+
+    def _node_bus(self, name: str) -> can.BusABC:
+        """A node's own transceiver; behind a fault injector when the scenario needs one."""
+        bus = self._open(name)
+        if not self._bus_faults:
+            return bus
+        inj = FaultInjector(bus, seed=self.seed * 1000 + len(self.injectors), clock=self.clock.now, own=False)
+        self.injectors.append(inj)
+        return inj
+
+    def shutdown(self) -> None:
+        for b in self._buses:
+            try:
+                b.shutdown()
+            except Exception:  # pragma: no cover - best effort on exit
+                log.debug("bus shutdown failed", exc_info=True)
+
+    # --- events --------------------------------------------------------------------------------
+    def _wheel_slot(self, ref) -> int:
+        if isinstance(ref, int):
+            return ref
+        return [w.name for w in self.cfg.wheels].index(ref)
+
+    def _apply_event(self, ev, now: float) -> None:
+        d = ev.do
+        until = None if ev.for_s is None else now + ev.for_s
+        if d in BUS_FAULTS:
+            # the rule goes on every transceiver: each node's sends of the named ids are hit
+            for inj in self.injectors:
+                inj.add(d, ids=set(ev.ids) if ev.ids else None, probability=ev.probability,
+                        delay_s=ev.delay_s, start=now, end=until)
+        elif d == "driver_silent":
+            self.silent.add(self._wheel_slot(ev.wheel))
+            self.plant.set_motor_power(self._wheel_slot(ev.wheel), False)
+        elif d == "driver_reset":
+            i = self._wheel_slot(ev.wheel)
+            self.drivers[i] = MotorDriver(self.cfg, i, self.drivers[i].bus, self.plant.ports[i])
+            self._rebind_driver(i)
+        elif d.startswith("encoder_"):
+            self.plant.set_encoder_fault(self._wheel_slot(ev.wheel), d.split("_", 1)[1])
+        elif d == "friction":
+            self.plant.set_friction_override(ev.friction_mu)
+        elif d == "estop":
+            self.host.sender.estop(now)
+        elif d in ("reset", "enable", "disable"):
+            self.host.sender.command(d.upper(), now)
+
+    def _end_event(self, ev) -> None:
+        d = ev.do
+        if d == "driver_silent":
+            i = self._wheel_slot(ev.wheel)
+            self.silent.discard(i)
+            self.plant.set_motor_power(i, True)
+        elif d.startswith("encoder_"):
+            self.plant.set_encoder_fault(self._wheel_slot(ev.wheel), None)
+        elif d == "friction":
+            self.plant.set_friction_override(None)
+
+    # --- the run -------------------------------------------------------------------------------
+    def _rebind_driver(self, i: int) -> None:
+        self._driver_tasks[i] = self.drivers[i]
+
+    def run(self, progress=None) -> RunResult:
+        """Run the scenario to its end (or duration_s); returns telemetry and figures."""
+        cfg = self.cfg
+        sched = Scheduler(self.clock)
+        self.sched = sched
+        # Tasks due at the same instant run in registration order: the plant first (physics up
+        # to now), then the drivers (sample encoders, drive motors), then the controller, then
+        # the host and the observers.
+        sched.add("plant", cfg.plant.step_s, lambda now: self.plant.advance(now))
+        self._driver_tasks = list(self.drivers)
+        d_period = 1.0 / cfg.drivers.loop_rate_hz
+        for i in range(len(self.drivers)):
+            sched.add(f"driver{i}", d_period, self._driver_tick(i))
+        c_period = 1.0 / cfg.controller.loop_rate_hz
+        sched.add_node(self.controller, c_period)
+        sched.add("host", 1.0 / cfg.bus.protocol.command_rate_hz / 4, self.host.tick)
+        pending = sorted(enumerate(self.scenario.events), key=lambda e: (e[1].at_s, e[0]))
+        ends: list[tuple[float, int]] = []
+        self.event_times = [e.at_s for e in self.scenario.events]
+        state = {"next": 0}
+
+        def events(now: float) -> None:
+            while state["next"] < len(pending) and pending[state["next"]][1].at_s <= now + 1e-12:
+                _, ev = pending[state["next"]]
+                self._apply_event(ev, now)
+                if ev.for_s is not None:
+                    ends.append((ev.at_s + ev.for_s, state["next"]))
+                state["next"] += 1
+            for item in [e for e in ends if e[0] <= now + 1e-12]:
+                ends.remove(item)
+                self._end_event(pending[item[1]][1])
+
+        sched.add("events", c_period, events)
+        self._init_telemetry()
+        sched.add("telemetry", c_period, self._sample)
+        if progress is not None:
+            sched.add("progress", 0.1, lambda now: progress(now, self.duration_s))
+        t0 = time.perf_counter()
+        try:
+            sched.run_until(self.duration_s)
+        finally:
+            wall = time.perf_counter() - t0
+            self.shutdown()
+        stats = sched.stats()
+        tel = {k: np.asarray(v, dtype=float) for k, v in self._tel.items()}
+        overruns = int(sum(s.get("overruns", 0) for s in stats["tasks"].values())) if "tasks" in stats else 0
+        nodes = {"controller": self.controller.counters(),
+                 **{f"driver{i}": d.counters() for i, d in enumerate(self.drivers)}}
+        return RunResult(telemetry=tel, frames=self.tap.frames, wall_s=wall, sim_s=self.duration_s,
+                         event_times=self.event_times, bus_bits=self.tap.bits_total,
+                         bus_load_peak_pct=self.tap.peak_pct, scheduler_stats=stats, nodes=nodes,
+                         start_pose=tuple(cfg.plant.initial_pose[:2]) + (math.radians(cfg.plant.initial_pose[2]),),
+                         overruns=overruns)
+
+    def _driver_tick(self, i: int):
+        def tick(now: float) -> None:
+            if i in self.silent:
+                return
+            d = self._driver_tasks[i]
+            d.poll(now)
+            d.tick(now)
+        return tick
+
+    # --- telemetry -----------------------------------------------------------------------------
+    def _init_telemetry(self) -> None:
+        self._tel = {k: [] for k in (
+            "t", "true_x", "true_y", "true_heading", "true_vx", "true_vy", "true_wz",
+            "odom_x", "odom_y", "odom_heading", "odom_vx", "odom_vy", "odom_wz",
+            "cmd_vx", "cmd_vy", "cmd_wz", "slip_residual", "state", "saturations", "bus_load_pct")}
+        n = len(self.cfg.wheels)
+        for k in ("setpoints", "measured_wheel_speeds", "true_wheel_speeds", "wheel_slip", "currents"):
+            self._tel[k] = []
+        self._n = n
+
+    def _sample(self, now: float) -> None:
+        self.tap.drain(now)
+        tr = self.plant.truth()
+        c = self.controller
+        T = self._tel
+        T["t"].append(now)
+        T["true_x"].append(tr.x)
+        T["true_y"].append(tr.y)
+        T["true_heading"].append(tr.heading)
+        T["true_vx"].append(tr.vx)
+        T["true_vy"].append(tr.vy)
+        T["true_wz"].append(tr.wz)
+        ox, oy, oh = c.odom_pose
+        T["odom_x"].append(ox)
+        T["odom_y"].append(oy)
+        T["odom_heading"].append(oh)
+        tvx, tvy, twz = c.odom_twist
+        T["odom_vx"].append(tvx)
+        T["odom_vy"].append(tvy)
+        T["odom_wz"].append(twz)
+        cvx, cvy, cwz = c.cmd_twist
+        T["cmd_vx"].append(cvx)
+        T["cmd_vy"].append(cvy)
+        T["cmd_wz"].append(cwz)
+        T["slip_residual"].append(c.slip_residual)
+        T["state"].append(c.state)
+        T["saturations"].append(c.saturation_events)
+        T["bus_load_pct"].append(self.tap.load_pct(now))
+        T["setpoints"].append(list(c.wheel_setpoints))
+        T["measured_wheel_speeds"].append(list(c.wheel_speeds))
+        T["true_wheel_speeds"].append(list(tr.wheel_speeds))
+        T["wheel_slip"].append(list(tr.slip))
+        T["currents"].append(list(tr.currents))

@@ -1,0 +1,243 @@
+"""Single nodes in real time, for vcan bench tests and hardware-in-the-loop rehearsals.
+
+- `holocart controller CONFIG --bus socketcan:vcan0`: the motion controller alone;
+- `holocart drivers CONFIG --bus socketcan:vcan0`: one emulated driver per wheel with the plant
+  behind them (what your own controller talks to instead of the robot);
+- `holocart twist VX VY WZ --bus ...`: a twist stream at the command rate (ENABLE first);
+- `holocart estop --bus ...`, `holocart reset --bus ...`.
+Each runs until Ctrl-C / SIGTERM or --duration.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import sys
+
+from firmware.config import ConfigError, load_robot
+
+
+def _config_args(p) -> None:
+    p.add_argument("config", help="robot YAML file")
+    p.add_argument("--bus", help="bus spec overriding the config, e.g. socketcan:vcan0")
+    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
+                   help="override a config field, e.g. --set controller.loop_rate_hz=100 (repeatable)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until Ctrl-C)")
+    p.add_argument("--spin-us", type=float, help="real-time clock: busy-wait this long before each "
+                                                   "deadline (default: the measured setting, 0 = plain sleep)")
+    p.add_argument("--stats", action="store_true", help="print loop and frame statistics as JSON on exit")
+
+
+def _open(cfg, spec):
+    from bus.factory import open_bus
+
+    return open_bus(cfg.bus, spec=spec)
+
+
+def _run_realtime(sched, args, report) -> int:
+    """Run a real-time scheduler until SIGINT/SIGTERM or --duration; print stats if asked."""
+    def stop(signum, frame):
+        sched.stop()
+
+    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
+            raise ConfigError(f"--duration: must be > 0, got {args.duration}")
+        sched.run_until(args.duration if args.duration is not None else math.inf)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    if args.stats:
+        print(json.dumps({"scheduler": sched.stats(), **report()}, indent=2, default=float))
+    return 0
+
+
+def _clock(args):
+    from firmware.clock import RealClock
+
+    return RealClock() if args.spin_us is None else RealClock(spin_s=args.spin_us * 1e-6)
+
+
+# --- holocart controller ---------------------------------------------------------------------------
+
+class controller:
+    """holocart controller CONFIG: the motion controller alone, in real time, on a real bus."""
+
+    add_arguments = staticmethod(_config_args)
+
+    @staticmethod
+    def run(args) -> int:
+        from firmware.controller import MotionController
+        from firmware.scheduler import Scheduler
+
+        cfg = load_robot(args.config, args.set)
+        bus = _open(cfg, args.bus)
+        try:
+            node = MotionController(cfg, bus)
+            sched = Scheduler(_clock(args), catch_exceptions=True)
+            sched.add_node(node, 1.0 / cfg.controller.loop_rate_hz)
+            print(f"holocart controller: {cfg.name} at {cfg.controller.loop_rate_hz:g} Hz on "
+                  f"{bus.channel_info}; Ctrl-C stops", file=sys.stderr, flush=True)
+            return _run_realtime(sched, args, lambda: {"controller": node.counters()})
+        finally:
+            bus.shutdown()
+
+
+# --- holocart drivers ------------------------------------------------------------------------------
+
+class drivers:
+    """holocart drivers CONFIG: one emulated motor driver per wheel, with the plant behind them."""
+
+    add_arguments = staticmethod(_config_args)
+
+    @staticmethod
+    def run(args) -> int:
+        from firmware.driver import MotorDriver
+        from firmware.scheduler import Scheduler
+        from sim.plant import Plant
+
+        cfg = load_robot(args.config, args.set)
+        plant = Plant(cfg)
+        buses = []
+        try:
+            nodes = []
+            for i in range(len(cfg.wheels)):  # one transceiver per driver, as separate boards
+                buses.append(_open(cfg, args.bus))
+                nodes.append(MotorDriver(cfg, i, buses[-1], plant.ports[i]))
+            sched = Scheduler(_clock(args), catch_exceptions=True)
+            sched.add("plant", cfg.plant.step_s, plant.advance)
+            for d in nodes:
+                sched.add_node(d, 1.0 / cfg.drivers.loop_rate_hz, name=f"driver{d.node_id}")
+            print(f"holocart drivers: {cfg.name}, {len(nodes)} drivers (node ids "
+                  f"{', '.join(str(d.node_id) for d in nodes)}) at {cfg.drivers.loop_rate_hz:g} Hz on "
+                  f"{buses[0].channel_info}; Ctrl-C stops", file=sys.stderr, flush=True)
+
+            def report():
+                t = plant.truth()
+                return {"drivers": {d.node_id: d.counters() for d in nodes},
+                        "truth": {"x": t.x, "y": t.y, "heading": t.heading, "vx": t.vx, "vy": t.vy, "wz": t.wz}}
+            return _run_realtime(sched, args, report)
+        finally:
+            for b in buses:
+                b.shutdown()
+
+
+# --- host-side tools -------------------------------------------------------------------------------
+
+def _host_bus(args):
+    from bus.factory import open_bus
+    from firmware.config import BusConfig
+
+    if args.config:
+        cfg = load_robot(args.config)
+        return open_bus(cfg.bus, spec=args.bus), cfg.bus.protocol.command_rate_hz
+    if not args.bus:
+        raise ConfigError("give --bus SPEC (e.g. socketcan:vcan0) or --config CONFIG")
+    return open_bus(BusConfig(), spec=args.bus), 50.0
+
+
+def _host_args(p) -> None:
+    p.add_argument("--bus", help="bus spec, e.g. socketcan:vcan0 (default: the config's bus)")
+    p.add_argument("--config", help="robot YAML whose bus section (and command rate) to use")
+
+
+class twist:
+    """holocart twist VX VY WZ: stream a body (or field-centric) twist at the command rate."""
+
+    @staticmethod
+    def add_arguments(p) -> None:
+        p.add_argument("vx", type=float, help="m/s, forward")
+        p.add_argument("vy", type=float, help="m/s, left")
+        p.add_argument("wz", type=float, help="rad/s, counter-clockwise")
+        p.add_argument("--for", dest="for_s", type=float, default=1.0, help="seconds to stream (default 1)")
+        p.add_argument("--field", action="store_true", help="field-centric (world frame) twist")
+        p.add_argument("--rate", type=float, help="frames per second (default: the config's command rate, or 50)")
+        p.add_argument("--no-enable", action="store_true", help="do not send ControllerCommand ENABLE first")
+        _host_args(p)
+
+    @staticmethod
+    def run(args) -> int:
+        from firmware.clock import RealClock
+        from sim.host import TwistSender
+
+        for name in ("vx", "vy", "wz", "for_s"):
+            if not math.isfinite(getattr(args, name)):
+                raise ConfigError(f"{name}: must be a finite number, got {getattr(args, name)}")
+        if args.for_s <= 0:
+            raise ConfigError(f"--for: must be > 0, got {args.for_s}")
+        bus, rate = _host_bus(args)
+        rate = args.rate or rate
+        if not rate > 0:
+            raise ConfigError(f"--rate: must be > 0, got {rate}")
+        try:
+            s = TwistSender(bus)
+            clock = RealClock(spin_s=0.0)
+            if not args.no_enable:
+                s.command("ENABLE")
+            frame = "field" if args.field else "body"
+            stopped = {"v": False}
+
+            def stop(signum, frame_):
+                stopped["v"] = True
+
+            old = signal.signal(signal.SIGINT, stop)
+            try:
+                n = max(1, int(round(args.for_s * rate)))
+                for k in range(n):
+                    if stopped["v"]:
+                        break
+                    clock.sleep_until(k / rate)
+                    s.send_twist(args.vx, args.vy, args.wz, frame)
+            finally:
+                signal.signal(signal.SIGINT, old)
+            if s.saturated:
+                print(f"holocart twist: {s.saturated} frames saturated to the DBC range", file=sys.stderr)
+            print(f"holocart twist: sent {s.sent} frames ({s.errors} failed) on {bus.channel_info}",
+                  file=sys.stderr)
+            return 0 if s.errors == 0 else 1
+        finally:
+            bus.shutdown()
+
+
+class estop:
+    """holocart estop: send the emergency stop frame (highest priority on the bus)."""
+
+    @staticmethod
+    def add_arguments(p) -> None:
+        _host_args(p)
+
+    @staticmethod
+    def run(args) -> int:
+        from sim.host import TwistSender
+
+        bus, _ = _host_bus(args)
+        try:
+            s = TwistSender(bus)
+            s.estop()
+            return 0 if s.errors == 0 else 1
+        finally:
+            bus.shutdown()
+
+
+class reset:
+    """holocart reset: clear a latched controller FAULT (ControllerCommand RESET)."""
+
+    @staticmethod
+    def add_arguments(p) -> None:
+        _host_args(p)
+        p.add_argument("--enable", action="store_true", help="send ENABLE after the reset")
+
+    @staticmethod
+    def run(args) -> int:
+        from sim.host import TwistSender
+
+        bus, _ = _host_bus(args)
+        try:
+            s = TwistSender(bus)
+            s.command("RESET")
+            if args.enable:
+                s.command("ENABLE")
+            return 0 if s.errors == 0 else 1
+        finally:
+            bus.shutdown()

@@ -1,0 +1,151 @@
+"""holocart run CONFIG: the whole robot (controller, drivers, plant) on one bus, running a scenario.
+
+Lockstep by default (simulated clock, lockstep bus, deterministic, faster than real time);
+--realtime paces to the wall clock on the config's bus (virtual unless --bus says otherwise).
+Without --scenario it runs the built-in demo. Writes the bus log (candump format; .asc/.blf by
+--log-name extension), telemetry.csv, summary.json and report.png into --out (default
+runs/<timestamp>/). Exit 0 when every expectation passes, 1 when one fails, 2 on a bad file.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import json
+import math
+import sys
+from pathlib import Path
+
+import can
+
+from firmware.config import ConfigError, load_robot
+from sim import metrics
+from sim.scenario import demo, load_scenario
+
+
+def add_arguments(p) -> None:
+    p.add_argument("config", help="robot YAML file, e.g. configs/mecanum4.yaml")
+    p.add_argument("--scenario", help="scenario YAML (default: the built-in demo)")
+    p.add_argument("--realtime", action="store_true", help="pace to the wall clock on a real-time bus")
+    p.add_argument("--bus", help="bus spec overriding the config, e.g. socketcan:vcan0 or virtual:demo")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (default: the scenario's length)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random choice (faults, noise)")
+    p.add_argument("--out", help="output folder (default runs/<timestamp>/)")
+    p.add_argument("--log-name", default="bus.log", help="bus log file name; .log candump, .asc, .blf")
+    p.add_argument("--no-plot", action="store_true", help="skip report.png")
+
+
+def _fmt3(v) -> str:
+    return "(" + ", ".join(f"{x:+.2f}" for x in v) + ")"
+
+
+def summary_table(summary: dict) -> str:
+    rows = [f"{'phase':<14} {'frame':<5} {'commanded':>22} {'achieved':>22} {'twist err':>9} "
+            f"{'pose err m':>10} {'odom err m':>10} {'sat':>4}"]
+    for r in summary["phases"]:
+        rows.append(f"{r['phase']:<14} {r['frame']:<5} {_fmt3(r['commanded']):>22} {_fmt3(r['achieved']):>22} "
+                    f"{r['twist_error']:>9.3f} {r['pose_error_m']:>10.3f} {r['odometry_error_m']:>10.3f} "
+                    f"{r['saturation_events']:>4}")
+    s = summary
+    lat = s.get("loop", {})
+    rows.append("")
+    rows.append(f"bus load mean {s['bus_load_mean']:.1f} %, peak {s['bus_load_peak']:.1f} % "
+                f"({s['frames']} frames at {s['bitrate']} bit/s)")
+    rows.append(f"loop: {s['overruns']} overruns; controller tick {lat.get('exec_us_mean') or 0:.1f} µs mean, "
+                f"lateness p50 {lat.get('late_us_p50') or 0:.1f} µs, p99 {lat.get('late_us_p99') or 0:.1f} µs "
+                f"({'wall clock' if s['mode'] == 'real time' else 'simulated: always 0'}); "
+                f"real-time factor {s['real_time_factor']:.1f}×")
+    rows.append(f"final controller state {s['final_state']}; rejected frames {s['rejected_frames']}")
+    for e in s["expectations"]["checks"]:
+        rows.append(f"  [{'PASS' if e['passed'] else 'FAIL'}] {e['name']}: {e['detail']}")
+    rows.append("expectations: " + ("all passed" if s["expectations"]["passed"] else "FAILED"))
+    return "\n".join(rows)
+
+
+def build_summary(cfg, scenario, result, args_seed: int, mode: str) -> dict:
+    from bus.codec import protocol
+
+    tel = result.telemetry
+    phases = metrics.phase_table(tel, scenario, result.start_pose)
+    state_names = protocol().choices("ControllerState", "state")
+    checks = [metrics.check(e, tel, scenario, result.event_times, result.start_pose, state_names)
+              for e in scenario.expect]
+    ctrl_stats = result.scheduler_stats.get("tasks", {}).get("controller", {})
+    bits_mean = 100.0 * result.bus_bits / (cfg.bus.bitrate * result.sim_s) if result.sim_s > 0 else 0.0
+    rejected = sum(sum(n["rejected"].values()) for n in result.nodes.values())
+    return {
+        "robot": cfg.name,
+        "scenario": scenario.name,
+        "mode": mode,
+        "seed": args_seed,
+        "duration_s": result.sim_s,
+        "wall_s": result.wall_s,
+        "real_time_factor": result.real_time_factor,
+        "bitrate": cfg.bus.bitrate,
+        "frames": len(result.frames),
+        "bus_load_mean": bits_mean,
+        "bus_load_peak": result.bus_load_peak_pct,
+        "overruns": result.overruns,
+        "loop": {k: ctrl_stats.get(k) for k in ("ticks", "overruns", "skipped", "late_us_p50", "late_us_p99",
+                                                 "late_us_p999", "late_us_max", "exec_us_mean", "exec_us_max")},
+        "final_state": state_names.get(int(tel["state"][-1]), "?") if len(tel["t"]) else "?",
+        "rejected_frames": rejected,
+        "nodes": result.nodes,
+        "phases": phases,
+        "expectations": {"passed": all(c["passed"] for c in checks), "checks": checks},
+    }
+
+
+def write_outputs(out: Path, cfg, scenario, result, summary: dict, log_name: str, plot: bool) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    with can.Logger(str(out / log_name)) as logger:
+        for msg in result.frames:
+            logger.on_message_received(msg)
+    tel = result.telemetry
+    names = [w.name for w in cfg.wheels]
+    with open(out / "telemetry.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        scalar = [k for k, v in tel.items() if v.ndim == 1]
+        vector = [k for k, v in tel.items() if v.ndim == 2]
+        w.writerow(scalar + [f"{k}.{n}" for k in vector for n in names])
+        for i in range(len(tel["t"])):
+            w.writerow([f"{tel[k][i]:.9g}" for k in scalar] + [f"{tel[k][i, j]:.9g}" for k in vector
+                                                             for j in range(len(names))])
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    if plot and len(tel["t"]):
+        from sim.report import draw
+
+        tx, ty, _ = metrics.truth_in_odom_frame(tel, result.start_pose)
+        tel = dict(tel, odometry_error_m=metrics.odometry_error(tel, result.start_pose))
+        draw(tel, summary["phases"], names, out / "report.png",
+             f"{cfg.name} — {scenario.name} ({summary['mode']})", (tx, ty))
+
+
+def _progress(now: float, total: float) -> None:
+    frac = min(1.0, now / total) if total > 0 else 1.0
+    n = int(frac * 30)
+    sys.stderr.write(f"\r[{'#' * n}{'.' * (30 - n)}] {now:6.1f}/{total:.1f} s")
+    sys.stderr.flush()
+
+
+def run(args) -> int:
+    from sim.bench import Bench
+
+    cfg = load_robot(args.config)
+    scenario = load_scenario(args.scenario) if args.scenario else demo()
+    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
+        raise ConfigError(f"--duration: must be > 0, got {args.duration}")
+    out = Path(args.out) if args.out else Path("runs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    bench = Bench(cfg, scenario, realtime=args.realtime, bus_spec=args.bus, seed=args.seed,
+                  duration_s=args.duration)
+    mode = "real time" if args.realtime else "lockstep"
+    print(f"holocart run: {cfg.name}, scenario {scenario.name}, {bench.duration_s:g} s, {mode}"
+          + (f" on {args.bus}" if args.bus else ""), flush=True)
+    result = bench.run(progress=_progress if args.realtime and sys.stderr.isatty() else None)
+    if args.realtime and sys.stderr.isatty():
+        sys.stderr.write("\n")
+    summary = build_summary(cfg, scenario, result, args.seed, mode)
+    write_outputs(out, cfg, scenario, result, summary, args.log_name, not args.no_plot)
+    print(summary_table(summary))
+    print(f"wrote {out}/: {args.log_name}, telemetry.csv, summary.json" + ("" if args.no_plot else ", report.png"))
+    return 0 if summary["expectations"]["passed"] else 1

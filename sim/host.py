@@ -1,0 +1,90 @@
+"""The host side of a bench run: what a user's program would send the robot over CAN.
+
+It plays a scenario's twist timeline as a twist stream at the protocol's command rate and sends
+the lifecycle commands (enable, e-stop, reset) the scenario asks for. It is a plain node: it
+talks only through its bus.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import can
+
+from bus.codec import protocol
+from sim.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+
+class TwistSender:
+    """Encodes twist, e-stop and controller commands; shared by the bench host and `holocart twist`."""
+
+    def __init__(self, bus: can.BusABC):
+        self.bus = bus
+        p = protocol()
+        self.twist = p["TwistCommand"]
+        self.ctrl = p["ControllerCommand"]
+        self.estop_codec = p["EStop"]
+        self.frame_values = {"body": p.value("TwistCommand", "frame", "BODY"),
+                             "field": p.value("TwistCommand", "frame", "FIELD")}
+        self.commands = {c: p.value("ControllerCommand", "command", c) for c in ("ENABLE", "DISABLE", "RESET")}
+        self.seq = 0
+        self.sent = 0
+        self.errors = 0
+        self.saturated = 0
+
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+            self.sent += 1
+        except (can.CanError, OSError) as exc:
+            self.errors += 1
+            log.debug("host send failed: %s", exc)
+
+    def send_twist(self, vx: float, vy: float, wz: float, frame: str = "body", now: float = 0.0) -> None:
+        self.seq = (self.seq + 1) & 0xFF
+        msg = self.twist.message_seq((vx, vy, wz, self.frame_values[frame], self.seq), timestamp=now)
+        if self.twist.saturated:
+            self.saturated += 1
+        self._send(msg)
+
+    def command(self, name: str, now: float = 0.0) -> None:
+        """Send ControllerCommand ENABLE / DISABLE / RESET."""
+        self._send(self.ctrl.message_seq((self.commands[name],), timestamp=now))
+
+    def estop(self, now: float = 0.0, source: int = 0) -> None:
+        self._send(self.estop_codec.message_seq((source,), timestamp=now))
+
+
+class ScenarioHost:
+    """Plays a scenario: enable at t=0, then each phase's twist stream at the command rate."""
+
+    def __init__(self, scenario: Scenario, bus: can.BusABC, command_rate_hz: float):
+        self.scenario = scenario
+        self.sender = TwistSender(bus)
+        self.period_s = 1.0 / command_rate_hz
+        self.phases = scenario.phase_times()
+        self.index = 0
+        self.started = False
+        self.next_twist_s = 0.0
+
+    def phase_at(self, now: float):
+        """The (phase, start, end) running at `now` (the last one after the end)."""
+        while self.index < len(self.phases) - 1 and now >= self.phases[self.index][2] - 1e-12:
+            self.index += 1
+        return self.phases[self.index]
+
+    def tick(self, now: float) -> None:
+        if not self.started:
+            self.started = True
+            if self.scenario.enable:
+                self.sender.command("ENABLE", now)
+        if now + 1e-12 < self.next_twist_s:
+            return
+        self.next_twist_s += self.period_s
+        phase, _, end = self.phase_at(now)
+        if now >= end - 1e-12 or not phase.stream:
+            return
+        vx, vy, wz = phase.twist
+        self.sender.send_twist(vx, vy, wz, phase.frame, now)
