@@ -132,7 +132,7 @@ def run(args) -> int:
     from sim.bench import Bench
 
     cfg = load_robot(args.config)
-    scenario = load_scenario(args.scenario) if args.scenario else demo()
+    scenario = load_scenario(args.scenario, cfg) if args.scenario else demo()
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         raise ConfigError(f"--duration: must be > 0, got {args.duration}")
     out = Path(args.out) if args.out else Path("runs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")

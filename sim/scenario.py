@@ -139,10 +139,37 @@ class Scenario(_Model):
         return out
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Load and validate a scenario file, or raise ConfigError with a one-line message."""
+def load_scenario(path: str | Path, robot=None) -> Scenario:
+    """Load and validate a scenario file, or raise ConfigError with a one-line message.
+
+    With `robot` (a RobotConfig), wheel references are checked against its wheels too.
+    """
     data, text = read_yaml(path)
-    return validate(Scenario, data, str(path), text)
+    sc = validate(Scenario, data, str(path), text)
+    if robot is not None:
+        check_wheels(sc, robot, str(path), text)
+    return sc
+
+
+def wheel_slot(ref, robot) -> int | None:
+    """Slot of a wheel given by name or slot number, or None if the robot has no such wheel."""
+    names = [w.name for w in robot.wheels]
+    if isinstance(ref, int):
+        return ref if 0 <= ref < len(names) else None
+    return names.index(ref) if ref in names else None
+
+
+def check_wheels(sc: Scenario, robot, source: str, text: str = "") -> None:
+    """Every event's `wheel:` must name a wheel of the robot."""
+    from firmware.config import ConfigError, _line_map
+
+    lines = _line_map(text) if text else {}
+    for i, ev in enumerate(sc.events):
+        if ev.wheel is not None and wheel_slot(ev.wheel, robot) is None:
+            line = lines.get(("events", i, "wheel")) or lines.get(("events", i))
+            where = f"{source}:{line}" if line else source
+            raise ConfigError(f"{where}: events[{i}].wheel: no wheel {ev.wheel!r} on {robot.name} "
+                              f"(wheels: {', '.join(w.name for w in robot.wheels)}; or a slot 0..{len(robot.wheels) - 1})")
 
 
 def demo() -> Scenario:

@@ -1,0 +1,133 @@
+"""`holocart run` end to end: the demo, every shipped scenario, outputs, exit codes, determinism."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cantools
+import can
+import pytest
+
+from sim.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = sorted((ROOT / "configs" / "scenarios").glob("*.yaml"))
+MECANUM = str(ROOT / "configs" / "mecanum4.yaml")
+
+SHORT = """\
+name: short
+phases:
+  - {name: forward, for_s: 0.6, twist: [0.4, 0.0, 0.0]}
+  - {name: strafe, for_s: 0.6, twist: [0.0, 0.4, 0.0]}
+events:
+  - {at_s: 0.3, do: drop, ids: [0x010], probability: 0.3, for_s: 0.2}
+expect:
+  - {name: moved forward then left, pose: [0.25, 0.18, 0], tolerance_m: 0.03}
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "s.yaml") -> str:
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+def test_the_demo_writes_log_telemetry_summary_and_report(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", MECANUM, "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    for phase in ("forward", "strafe_left", "diagonal", "spin", "arc", "square_east", "stop"):
+        assert phase in text
+    assert "bus load mean" in text and "real-time factor" in text and "all passed" in text
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("real_time_factor", "bus_load_mean", "bus_load_peak", "overruns", "phases", "expectations"):
+        assert key in summary
+    assert summary["expectations"]["passed"] is True
+    assert 20.0 < summary["bus_load_mean"] <= summary["bus_load_peak"] < 70.0
+    forward = next(p for p in summary["phases"] if p["phase"] == "forward")
+    assert forward["achieved"][0] == pytest.approx(0.5, abs=0.01)
+    assert {"twist_error", "pose_error_m", "odometry_error_m"} <= set(forward)
+    assert (out / "report.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    header = (out / "telemetry.csv").read_text().splitlines()[0].split(",")
+    assert "true_x" in header and "odom_x" in header and "setpoints.front_left" in header
+
+
+def test_the_bus_log_is_candump_format_and_decodes_with_cantools(tmp_path):
+    out = tmp_path / "run"
+    assert main(["run", MECANUM, "--scenario", write(tmp_path, SHORT), "--out", str(out), "--no-plot"]) == 0
+    db = cantools.database.load_file(str(ROOT / "bus" / "holocart.dbc"))
+    twists = []
+    with can.LogReader(str(out / "bus.log")) as reader:
+        for msg in reader:
+            if msg.arbitration_id == db.get_message_by_name("TwistCommand").frame_id:
+                twists.append(db.decode_message(msg.arbitration_id, msg.data))
+    assert twists and twists[0]["vx"] == pytest.approx(0.4) and twists[-1]["vy"] == pytest.approx(0.4)
+    # and the command-line decoder of cantools reads it too
+    r = subprocess.run([sys.executable, "-m", "cantools", "decode", str(ROOT / "bus" / "holocart.dbc")],
+                       stdin=open(out / "bus.log"), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "TwistCommand(" in r.stdout and "DriverFeedback_1(" in r.stdout
+
+
+def test_same_seed_gives_a_byte_identical_bus_log(tmp_path):
+    s = write(tmp_path, SHORT)
+    for d in ("a", "b"):
+        assert main(["run", MECANUM, "--scenario", s, "--seed", "7", "--out", str(tmp_path / d), "--no-plot"]) == 0
+    a, b = (tmp_path / "a" / "bus.log").read_bytes(), (tmp_path / "b" / "bus.log").read_bytes()
+    assert len(a) > 10_000 and a == b
+    main(["run", MECANUM, "--scenario", s, "--seed", "8", "--out", str(tmp_path / "c"), "--no-plot"])
+    assert (tmp_path / "c" / "bus.log").read_bytes() != a  # the drops are seeded
+
+
+@pytest.mark.parametrize("path", SCENARIOS, ids=lambda p: p.stem)
+def test_every_shipped_scenario_passes_on_mecanum4(tmp_path, path):
+    assert main(["run", MECANUM, "--scenario", str(path), "--out", str(tmp_path), "--no-plot"]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["expectations"]["passed"] and summary["expectations"]["checks"]
+
+
+def test_a_scenario_whose_expectation_fails_exits_1(tmp_path, capsys):
+    wrong = SHORT.replace("pose: [0.25, 0.18, 0]", "pose: [1.0, 0.0, 0]")
+    assert main(["run", MECANUM, "--scenario", write(tmp_path, wrong), "--out", str(tmp_path / "o"),
+                 "--no-plot"]) == 1
+    out = capsys.readouterr().out
+    assert "[FAIL] moved forward then left" in out and "expectations: FAILED" in out
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["expectations"]["passed"] is False
+
+
+@pytest.mark.parametrize("text, message", [
+    ("name: x\nphases: []\n", "phases: needs at least 1 items"),
+    ("name: x\nphases:\n  - {name: a, for_s: 1, twist: [1, 2]}\n", "phases[0].twist[2]: too few items"),
+    ("name: x\nphases:\n  - {name: a, for_s: 1}\nevents:\n  - {at_s: 1, do: explode}\n", "events[0].do: must be one of"),
+    ("name: x\nphases:\n  - {name: a, for_s: 1}\nevents:\n  - {at_s: 1, do: driver_silent}\n",
+     "events[0]: 'driver_silent' needs `wheel:`"),
+    ("name: x\nphases:\n  - {name: a, fors: 1}\n", "unknown key 'fors' (did you mean 'for_s'?)"),
+    ("name: x\nphases:\n  - {name: a, for_s: 1}\nexpect:\n  - {max_twist_error: 0.1, phase: b}\n",
+     "expect[0].phase: no phase named 'b'"),
+])
+def test_a_bad_scenario_file_exits_2_with_one_line(tmp_path, capsys, text, message):
+    path = write(tmp_path, text)
+    assert main(["run", MECANUM, "--scenario", path, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"holocart: {path}:") and message in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_an_unknown_wheel_in_a_scenario_is_a_file_error(tmp_path, capsys):
+    text = "name: x\nphases:\n  - {name: a, for_s: 1}\nevents:\n  - {at_s: 0.5, do: encoder_dead, wheel: middle}\n"
+    path = write(tmp_path, text)
+    assert main(["run", MECANUM, "--scenario", path, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "events[0].wheel: no wheel 'middle'" in err and "front_left" in err
+
+
+def test_a_realtime_run_on_the_virtual_bus_paces_to_the_wall_clock(tmp_path):
+    text = "name: rt\nphases:\n  - {name: forward, for_s: 0.5, twist: [0.3, 0.0, 0.0]}\n"
+    assert main(["run", MECANUM, "--realtime", "--scenario", write(tmp_path, text), "--out", str(tmp_path / "o"),
+                 "--no-plot"]) == 0
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["mode"] == "real time"
+    assert 0.5 < s["real_time_factor"] <= 1.05   # paced: never faster than the wall clock
+    assert s["frames"] > 1000
