@@ -17,6 +17,8 @@ from firmware.config import RobotConfig, load_robot
 def add_arguments(p) -> None:
     p.add_argument("config", help="robot YAML file, e.g. configs/mecanum4.yaml")
     p.add_argument("--json", action="store_true", help="print the same report as JSON")
+    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
+                   help="override a config field, e.g. --set controller.loop_rate_hz=500 (repeatable)")
 
 
 def report(cfg: RobotConfig) -> dict:
@@ -92,7 +94,7 @@ def format_report(r: dict, budget_text: str) -> str:
 def run(args) -> int:
     from bus.budget import format_budget, static_budget
 
-    cfg = load_robot(args.config)
+    cfg = load_robot(args.config, args.set)
     r = report(cfg)
     if args.json:
         print(json.dumps(r, indent=2, default=float))

@@ -26,6 +26,8 @@ from sim.scenario import demo, load_scenario
 def add_arguments(p) -> None:
     p.add_argument("config", help="robot YAML file, e.g. configs/mecanum4.yaml")
     p.add_argument("--scenario", help="scenario YAML (default: the built-in demo)")
+    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
+                   help="override a config field, e.g. --set controller.loop_rate_hz=500 (repeatable)")
     p.add_argument("--realtime", action="store_true", help="pace to the wall clock on a real-time bus")
     p.add_argument("--bus", help="bus spec overriding the config, e.g. socketcan:vcan0 or virtual:demo")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: the scenario's length)")
@@ -131,7 +133,7 @@ def _progress(now: float, total: float) -> None:
 def run(args) -> int:
     from sim.bench import Bench
 
-    cfg = load_robot(args.config)
+    cfg = load_robot(args.config, args.set)
     scenario = load_scenario(args.scenario, cfg) if args.scenario else demo()
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         raise ConfigError(f"--duration: must be > 0, got {args.duration}")

@@ -97,6 +97,14 @@ def test_a_scenario_whose_expectation_fails_exits_1(tmp_path, capsys):
     assert json.loads((tmp_path / "o" / "summary.json").read_text())["expectations"]["passed"] is False
 
 
+def test_the_estop_scenario_catches_drivers_that_only_cut_torque(tmp_path, capsys):
+    # With estop_mode coast the wheels free-wheel after the e-stop: the robot rolls on.
+    estop = str(ROOT / "configs" / "scenarios" / "estop.yaml")
+    assert main(["run", MECANUM, "--scenario", estop, "--set", "drivers.estop_mode=coast",
+                 "--out", str(tmp_path), "--no-plot"]) == 1
+    assert "[FAIL] every wheel stops" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("text, message", [
     ("name: x\nphases: []\n", "phases: needs at least 1 items"),
     ("name: x\nphases:\n  - {name: a, for_s: 1, twist: [1, 2]}\n", "phases[0].twist[2]: too few items"),
