@@ -43,6 +43,8 @@ from bus.dbc import database
 #: every value FrameError.reason can take
 FRAME_ERROR_REASONS = ("unknown_id", "bad_dlc", "remote", "error_frame", "extended")
 
+_new_message = can.Message.__new__
+
 _NODE_SUFFIX = re.compile(r"^(?P<kind>[A-Za-z]+)_(?P<n>\d+)$")
 
 
@@ -281,9 +283,27 @@ class MessageCodec:
         return self.encode_seq(seq)
 
     def message_seq(self, values: Sequence[float], timestamp: float = 0.0) -> can.Message:
-        """A ``can.Message`` ready for ``bus.send()`` (values in ``signal_names`` order)."""
-        return can.Message(arbitration_id=self.frame_id, is_extended_id=self.is_extended_id,
-                           data=self.encode_seq(values), timestamp=timestamp)
+        """A ``can.Message`` ready for ``bus.send()`` (values in ``signal_names`` order).
+
+        Every node transmit comes through here, so the message is filled slot by slot rather
+        than through ``can.Message.__init__`` (keyword parsing, type checks): the result is the
+        same message ``can.Message(arbitration_id=..., is_extended_id=..., data=..., timestamp=...)``
+        builds (``tests/test_bus_codec.py`` checks that).
+        """
+        msg = _new_message(can.Message)
+        msg.timestamp = timestamp
+        msg.arbitration_id = self.frame_id
+        msg.is_extended_id = self.is_extended_id
+        msg.is_remote_frame = False
+        msg.is_error_frame = False
+        msg.channel = None
+        data = msg.data = bytearray(self.encode_seq(values))
+        msg.dlc = len(data)
+        msg.is_fd = False
+        msg.is_rx = True
+        msg.bitrate_switch = False
+        msg.error_state_indicator = False
+        return msg
 
     def message(self, values: Mapping[str, Any], timestamp: float = 0.0) -> can.Message:
         """A ``can.Message`` from a ``{signal: value}`` mapping."""

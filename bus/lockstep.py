@@ -19,7 +19,12 @@ python-can's ``virtual`` interface, but:
   together arbitrate.
 * **delivery**: receivers see a frame only once ``clock()`` has passed its end of transmission;
   ``msg.timestamp`` is that end time. The sender does not receive its own frames unless
-  ``receive_own_messages=True``. ``can_filters`` work (applied on delivery, like hardware filters).
+  ``receive_own_messages=True``. ``can_filters`` work (applied on delivery, like hardware filters:
+  a frame a bus does not accept is never queued for it). Who receives a frame of a given id from
+  a given sender is worked out once and cached (a "route"), so filters cost nothing per frame.
+* **monitoring**: ``bus.set_monitor(fn)`` turns a bus into a passive listener of the wire:
+  ``fn(msg)`` is called with the shared received copy of every frame as it completes (a log's
+  ``list.append`` will do); the exact bits of those frames are in the channel's statistics.
 * **fast**: one :class:`can.Message` copy per frame, *shared by all receivers*: received messages
   must be treated as read-only (never mutate ``msg.data`` or ``msg.timestamp`` of a received
   message; copy it first). ``recv()`` is overridden and never blocks: simulated time does not pass
@@ -118,6 +123,8 @@ def arbitration_key(arbitration_id: int, is_extended_id: bool, is_remote_frame: 
 
 
 _SEQ_BITS = 40  # pending-frame order = arbitration key << 40 | arrival sequence number
+_INF = float("inf")
+_EXT_KEY = 1 << 29  # route key of a 29-bit id: aid | _EXT_KEY (a standard id is its own key)
 _new_message = Message.__new__
 
 
@@ -135,6 +142,7 @@ class LockstepChannel:
         self.default_clock = clock is None  # a ManualClock the channel made itself
         self.buses: list[LockstepBus] = []
         self.stats = ChannelStats()
+        self._monitors: tuple[Callable[[Message], object], ...] = ()
         self._reset_wire()
 
     def _reset_wire(self) -> None:
@@ -174,6 +182,28 @@ class LockstepChannel:
         return frame_bits(msg.arbitration_id, msg.data, msg.is_extended_id, msg.is_remote_frame,
                           msg.dlc) * self.bit_time
 
+    # -- delivery routes -----------------------------------------------------------------------
+    def _routes_changed(self) -> None:
+        """Forget every cached route: a bus joined or left, or its filters / monitor changed."""
+        for b in self.buses:
+            b._routes.clear()
+        self._monitors = tuple(b._monitor for b in self.buses if b._monitor is not None)
+
+    def _route(self, sender: "LockstepBus", key: int, aid: int, ext: bool) -> tuple:
+        """The receivers of a frame (aid, ext) sent by `sender`, as queue appends; cached on the
+        sender. Monitoring buses are not in it (they get every frame through their monitor)."""
+        out = []
+        for b in self.buses:
+            if b._monitor is not None:
+                continue
+            if b is sender:
+                if b.receive_own_messages and b._accepts(aid, ext):
+                    out.append(b._append_own)
+            elif b._accepts(aid, ext):
+                out.append(b._rx.append)
+        route = sender._routes[key] = tuple(out)
+        return route
+
     # -- the wire ------------------------------------------------------------------------------
     def advance(self, now: float) -> None:
         """Run the wire up to simulated time ``now``: finish, deliver and start transmissions."""
@@ -199,7 +229,7 @@ class LockstepChannel:
                 if start < self._idle_at:
                     start = self._idle_at
             else:
-                self.next_event = float("inf")
+                self.next_event = _INF
                 return
             if start >= now:  # frames may still be sent at `start` and join arbitration
                 self.next_event = start
@@ -244,17 +274,15 @@ class LockstepChannel:
         rx.is_rx = True
         rx.bitrate_switch = False
         rx.error_state_indicator = False
-        for b in self.buses:
-            if b is sender:
-                if b.receive_own_messages and (b._matchers is None or b._accept(rx)):
-                    own = _new_message(Message)
-                    for slot in _MESSAGE_SLOTS:
-                        setattr(own, slot, getattr(rx, slot))
-                    own.data = bytearray(data)
-                    own.is_rx = False
-                    b._rx.append(own)
-            elif b._matchers is None or b._accept(rx):
-                b._rx.append(rx)
+        # filters were applied when the route was made; unknown (sender, id) pairs are routed once
+        key = aid | _EXT_KEY if ext else aid
+        route = sender._routes.get(key)
+        if route is None:
+            route = self._route(sender, key, aid, ext)
+        for deliver in route:
+            deliver(rx)
+        for monitor in self._monitors:
+            monitor(rx)
 
     def __repr__(self) -> str:
         return (f"<LockstepChannel {self.name!r} {self.bitrate} bit/s, {len(self.buses)} buses, "
@@ -336,13 +364,16 @@ class LockstepBus(BusABC):
         self._clock = ch.clock
         self.channel_name = name
         self.channel_info = f"lockstep channel {name!r} at {ch.bitrate} bit/s"
-        self.receive_own_messages = bool(receive_own_messages)
+        self._own = bool(receive_own_messages)
         self.tx_queue_len = int(tx_queue_len)
         self._tx_pending = 0
         self._rx: deque[Message] = deque()
         self._matchers: tuple | None = None
+        self._routes: dict[int, tuple] = {}   # route key -> receivers' appends (see _route)
+        self._monitor: Callable[[Message], object] | None = None
         super().__init__(channel=name, can_filters=can_filters, **kwargs)
         ch.buses.append(self)
+        ch._routes_changed()
         for b in ch.buses:  # every bus follows the channel clock (it may have been replaced above)
             b._clock = ch.clock
 
@@ -408,7 +439,7 @@ class LockstepBus(BusABC):
     def _recv_internal(self, timeout: float | None):
         return self.recv(timeout), True
 
-    def _apply_filters(self, filters) -> None:
+    def _set_matchers(self, filters) -> None:
         if not filters:
             self._matchers = None
             return
@@ -418,12 +449,49 @@ class LockstepBus(BusABC):
             m.append((can_id & can_mask, can_mask, f.get("extended")))
         self._matchers = tuple(m)
 
-    def _accept(self, msg: Message) -> bool:
-        aid, ext = msg.arbitration_id, msg.is_extended_id
-        for want, mask, extended in self._matchers or ():
+    def _apply_filters(self, filters) -> None:
+        """python-can's hook for set_filters: new matchers, so every cached route is stale."""
+        self._set_matchers(filters)
+        self._ch._routes_changed()
+
+    def _accepts(self, aid: int, ext: bool) -> bool:
+        """Whether this bus's filters let a frame with this id through."""
+        if self._matchers is None:
+            return True
+        for want, mask, extended in self._matchers:
             if (aid & mask) == want and (extended is None or extended == ext):
                 return True
-        return self._matchers is None
+        return False
+
+    def _accept(self, msg: Message) -> bool:
+        return self._accepts(msg.arbitration_id, msg.is_extended_id)
+
+    def _append_own(self, rx: Message) -> None:
+        """Deliver a frame this bus sent back to itself: a private copy with is_rx=False."""
+        own = _new_message(Message)
+        for slot in _MESSAGE_SLOTS:
+            setattr(own, slot, getattr(rx, slot))
+        own.data = bytearray(rx.data)
+        own.is_rx = False
+        self._rx.append(own)
+
+    @property
+    def receive_own_messages(self) -> bool:
+        return self._own
+
+    @receive_own_messages.setter
+    def receive_own_messages(self, value: bool) -> None:
+        self._own = bool(value)
+        self._ch._routes_changed()
+
+    def set_monitor(self, fn: Callable[[Message], object] | None) -> None:
+        """Listen to the whole wire: ``fn(msg)`` for every frame as it completes (the shared,
+        read-only received copy), in wire order, frames this bus sent included; their exact
+        lengths add up in ``stats.bits``. A monitoring bus queues nothing for ``recv`` (which
+        still runs the wire up to the clock, and returns None). ``None`` makes it an ordinary
+        receiver again."""
+        self._monitor = fn
+        self._ch._routes_changed()
 
     def flush_tx_buffer(self) -> None:
         """Drop this bus's frames that have not started transmission."""
@@ -444,6 +512,8 @@ class LockstepBus(BusABC):
         ch = self._ch
         if self in ch.buses:
             ch.buses.remove(self)
+            self._routes.clear()
+            ch._routes_changed()
         with _channels_lock:
             if not ch.buses and _channels.get(ch.name) is ch:
                 del _channels[ch.name]

@@ -63,6 +63,9 @@ class Clock(Protocol):
     def sleep_until(self, t_s: float) -> None:
         """sleep_until_ns in seconds."""
 
+    # optional: wait_ns(t_ns) -> int, sleep_until_ns(t_ns) then now_ns() in one call (the
+    # scheduler uses it when the clock has it)
+
 
 class SimClock:
     """Simulated time: moves only forward, only when told. Hand `clock.now` to the lockstep bus."""
@@ -110,6 +113,13 @@ class SimClock:
     def sleep_until(self, t_s: float) -> None:
         self.sleep_until_ns(to_ns(t_s))
 
+    def wait_ns(self, t_ns: int) -> int:
+        """sleep_until_ns(t_ns), then now_ns(), in one call (the scheduler's per-tick wait)."""
+        if t_ns > self._ns:
+            self._ns = t_ns
+            self._s = t_ns / _NS
+        return self._ns
+
     def __repr__(self) -> str:
         return f"SimClock(now={self._s:.9f})"
 
@@ -155,6 +165,11 @@ class RealClock:
 
     def sleep_until(self, t_s: float) -> None:
         self.sleep_until_ns(to_ns(t_s))
+
+    def wait_ns(self, t_ns: int) -> int:
+        """sleep_until_ns(t_ns), then now_ns()."""
+        self.sleep_until_ns(t_ns)
+        return time.monotonic_ns() - self._t0
 
     def __repr__(self) -> str:
         return f"RealClock(spin_s={self.spin_s:g}, now={self.now():.6f})"

@@ -65,6 +65,7 @@ import logging
 import math
 import re
 import time
+from functools import partial
 
 import can
 
@@ -128,6 +129,21 @@ class StageStats:
         self.total_ns[i] += ns
         if ns > self.max_ns[i]:
             self.max_ns[i] = ns
+
+    def add_marks(self, first: int, marks: tuple[int, ...]) -> None:
+        """Stages first, first + 1, ... took the intervals between consecutive `marks` (ns):
+        one call per tick for the stages that follow each other."""
+        count, total, mx = self.count, self.total_ns, self.max_ns
+        i = first
+        prev = marks[0]
+        for t in marks[1:]:
+            ns = t - prev
+            prev = t
+            count[i] += 1
+            total[i] += ns
+            if ns > mx[i]:
+                mx[i] = ns
+            i += 1
 
     def reset(self) -> None:
         n = len(self.names)
@@ -233,7 +249,7 @@ class MotionController(Node):
             fb = proto.node("DriverFeedback", w.node_id)
             if fb.signal_names != fb0.signal_names:
                 raise ValueError(f"{fb.name} and {fb0.name} have different signals")
-            self.handlers[fb.frame_id] = (lambda v, _t, s=slot: self._on_feedback(s, v))
+            self.handlers[fb.frame_id] = partial(self._on_feedback, slot)
             hb_name = f"DriverHeartbeat_{w.node_id}"
             if hb_name in proto:
                 hb = proto[hb_name]
@@ -309,6 +325,7 @@ class MotionController(Node):
         # feedback input, per slot
         self._fb_pos = [0] * n
         self._fb_speed = [0.0] * n
+        self._fb_speed_new = True             # feedback speeds changed since the twist estimate
         self._fb_current = [0.0] * n
         self._fb_state = [self.DRV_DISABLED] * n
         self._fb_error = [0] * n
@@ -338,6 +355,12 @@ class MotionController(Node):
         self._cvx = self._cvy = self._cwz = 0.0  # commanded twist after the acceleration limit
         self._sp = [0.0] * n
         self._tq = [0.0] * n
+        # what the setpoints stage copies into the frame values each tick: (values, ((value
+        # index, source list, slot), ...)) per frame; signals of slots this robot lacks stay 0.0
+        self._sp_copy = tuple(
+            (vals, tuple((vi, self._tq if is_tq else self._sp, slot)
+                         for vi, slot, is_tq in fill if slot < n))
+            for _c, vals, fill in self._sp_rows)
         self._saturated = False
         self.saturation_events = 0
         self.saturated_ticks = 0
@@ -369,7 +392,7 @@ class MotionController(Node):
         """Drain the bus; `now` is the receive time of every frame in this batch."""
         t0 = time.perf_counter_ns()
         self._rx_now = now
-        k = super().poll(now, limit)
+        k = Node.poll(self, now, limit)
         self._stages.add(0, time.perf_counter_ns() - t0)
         return k
 
@@ -401,7 +424,7 @@ class MotionController(Node):
         self.estops += 1
         self._enter_fault(self._F_ESTOP, self._rx_now)
 
-    def _on_feedback(self, slot: int, v: tuple) -> None:
+    def _on_feedback(self, slot: int, v: tuple, _t: float = 0.0) -> None:
         i = self._fb_i
         state = v[i[3]]
         if state not in self._fb_states_known:
@@ -409,6 +432,7 @@ class MotionController(Node):
             return
         self._fb_pos[slot] = v[i[0]]
         self._fb_speed[slot] = v[i[1]]
+        self._fb_speed_new = True
         self._fb_current[slot] = v[i[2]]
         self._fb_state[slot] = state
         self._fb_error[slot] = v[i[4]]
@@ -483,7 +507,6 @@ class MotionController(Node):
     # the control tick
     def tick(self, now: float) -> None:
         perf = time.perf_counter_ns
-        stages = self._stages
         t0 = perf()
         last = self._last_now
         dt = self.period_s if last is None else now - last
@@ -509,12 +532,10 @@ class MotionController(Node):
                 self.refused_commands += 1
         self._supervise(now)
         t1 = perf()
-        stages.add(1, t1 - t0)
 
         # 2. odometry
         self._odometry(now)
         t2 = perf()
-        stages.add(2, t2 - t1)
 
         # 3. limits
         active = self._state == self.ACTIVE
@@ -527,7 +548,6 @@ class MotionController(Node):
             self._cmd_timeout = False
             self._saturated = False
         t3 = perf()
-        stages.add(3, t3 - t2)
 
         # 4. inverse kinematics
         vx, vy, wz = self._cvx, self._cvy, self._cwz
@@ -540,7 +560,6 @@ class MotionController(Node):
         else:
             self.kin.ik(vx, vy, wz, out=sp)
         t4 = perf()
-        stages.add(4, t4 - t3)
 
         # 5. setpoints: feed-forward torques, frame values
         if active and self.feedforward_enabled and dt > 0.0 and not (zero and pvx == 0.0
@@ -553,11 +572,10 @@ class MotionController(Node):
         else:
             for i in range(n):
                 tq[i] = 0.0
-        for _c, vals, fill in self._sp_rows:
-            for vi, slot, is_tq in fill:
-                vals[vi] = (tq[slot] if is_tq else sp[slot]) if slot < n else 0.0
+        for vals, copy in self._sp_copy:
+            for vi, src, slot in copy:
+                vals[vi] = src[slot]
         t5 = perf()
-        stages.add(5, t5 - t4)
 
         # 6. transmit
         ok = True
@@ -580,7 +598,7 @@ class MotionController(Node):
         for row in self.periodic:
             if now + 1e-12 >= row.next_s:
                 row.service(now)
-        stages.add(6, perf() - t5)
+        self._stages.add_marks(1, (t0, t1, t2, t3, t4, t5, perf()))
 
     def _supervise(self, now: float) -> None:
         """drivers_ok mask; in ACTIVE, feedback timeout / driver error / driver disabled faults."""
@@ -589,10 +607,13 @@ class MotionController(Node):
         t_act = self._t_active
         ok_mask = 0
         fault = 0
+        fb_time, fb_error, fb_state = self._fb_time, self._fb_error, self._fb_state
+        drv_fault = self.DRV_FAULT
         for i in range(self.n):
-            t = self._fb_time[i]
+            t = fb_time[i]
             fresh = t is not None and now - t <= to
-            err = self._fb_error[i] != 0 or self._fb_state[i] == self.DRV_FAULT
+            st = fb_state[i]
+            err = fb_error[i] != 0 or st == drv_fault
             if fresh and not err:
                 ok_mask |= 1 << i
             if not active:
@@ -606,7 +627,6 @@ class MotionController(Node):
                 continue
             if err:
                 fault |= self._F_DRV
-            st = self._fb_state[i]
             if st == self.DRV_ENABLED:
                 self._seen_enabled[i] = True
             elif st == self.DRV_DISABLED and (self._seen_enabled[i] or now - t_act > to):
@@ -665,8 +685,10 @@ class MotionController(Node):
                     self._x, self._y, self._psi = integrate_pose(self._x, self._y, self._psi,
                                                                  dx, dy, dpsi, 1.0)
                 self.odom_updates += 1
-        self._ovx, self._ovy, self._owz = self.kin.fk(self._fb_speed)
-        self._slip = self.kin.slip_residual(self._fb_speed)
+        if self._fb_speed_new:  # the twist estimate is a function of the feedback speeds only
+            self._fb_speed_new = False
+            self._ovx, self._ovy, self._owz = self.kin.fk(self._fb_speed)
+            self._slip = self.kin.slip_residual(self._fb_speed)
 
     def _limits(self, now: float, dt: float) -> None:
         """Target twist -> speed clamp -> wheel saturation -> acceleration limit (direction kept)."""

@@ -70,6 +70,7 @@ import logging
 import math
 import re
 from collections import deque
+from functools import partial
 from operator import itemgetter
 from typing import NamedTuple
 
@@ -232,13 +233,13 @@ class MotorDriver(Node):
             c = packed[0]
             si, ti = c.signal_names.index(f"speed_{slot}"), c.signal_names.index(f"torque_{slot}")
             lim = self.max_speed_rad_s + 0.5 * c.signal(f"speed_{slot}").scale
-            self.handlers[c.frame_id] = lambda v, _t, si=si, ti=ti, lim=lim: self._setpoint(v[si], v[ti], lim)
+            self.handlers[c.frame_id] = partial(self._setpoint, si, ti, lim)
             self.setpoint_frames += (c.name,)
         if per_wheel in proto:
             c = proto[per_wheel]
             si, ti = c.signal_names.index("speed"), c.signal_names.index("torque")
             lim = self.max_speed_rad_s + 0.5 * c.signal("speed").scale
-            self.handlers[c.frame_id] = lambda v, _t, si=si, ti=ti, lim=lim: self._setpoint(v[si], v[ti], lim)
+            self.handlers[c.frame_id] = partial(self._setpoint, si, ti, lim)
             self.setpoint_frames += (c.name,)
         self.handlers[cmd.frame_id] = self._on_command
         self.handlers[proto["EStop"].frame_id] = self._on_estop
@@ -319,9 +320,12 @@ class MotorDriver(Node):
     def poll(self, now: float, limit: int = 256) -> int:
         """Drain the bus (Node.poll) with `now` as the receive time of what arrives."""
         self._now = now
-        return super().poll(now, limit)
+        return Node.poll(self, now, limit)
 
-    def _setpoint(self, speed: float, torque: float, limit: float) -> None:
+    def _setpoint(self, si: int, ti: int, limit: float, values: tuple, _t: float) -> None:
+        """Handler of a setpoint frame (bound to its signal indices and range limit)."""
+        speed = values[si]
+        torque = values[ti]
         now = self._now
         self._wd_fed = now
         # NaN fails every comparison, so "not (<=)" also catches it
@@ -541,8 +545,9 @@ class MotorDriver(Node):
         port.set_current(i_cmd * sign)
 
         # 6. periodic transmits
+        due = now + 1e-12
         for row in self.periodic:
-            if now + 1e-12 >= row.next_s:
+            if due >= row.next_s:
                 row.service(now)
 
     # ============================================================================================

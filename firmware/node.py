@@ -13,7 +13,7 @@ from typing import Callable
 
 import can
 
-from bus.codec import FrameError, protocol
+from bus.codec import protocol
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +48,7 @@ class Node:
         self.name = name
         self.bus = bus
         self.proto = protocol()
+        self._codec_by_id = self.proto.by_id
         self.handlers = {}
         self.periodic: list[Periodic] = []
         self.rx_frames = 0
@@ -78,7 +79,8 @@ class Node:
     def on_frame(self, msg: can.Message) -> None:
         """Classify, decode and hand the frame to its handler; bad frames are counted, never raised."""
         self.rx_frames += 1
-        handler = self.handlers.get(msg.arbitration_id)
+        aid = msg.arbitration_id
+        handler = self.handlers.get(aid)
         if handler is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
             reason = self.proto.classify(msg)  # same verdict as decode_message, without decoding
             if reason is not None:
@@ -86,21 +88,38 @@ class Node:
                 return
             self.rx_ignored += 1  # a valid frame for someone else
             return
-        try:
-            _, values = self.proto.decode_message(msg)
-        except FrameError as exc:
-            self.rejected[exc.reason] += 1
+        # a standard data frame we have a handler for: the rest of Protocol.decode_message's
+        # checks (unknown id, then DLC), inline, on the hot path
+        codec = self._codec_by_id(aid)
+        if codec is None:
+            self.rejected["unknown_id"] += 1
             return
+        data = msg.data
+        if len(data) != codec.length or msg.dlc != codec.length:
+            self.rejected["bad_dlc"] += 1
+            return
+        values = codec.decode_seq(data)
         try:
             handler(values, msg.timestamp)
         except Exception:  # a handler bug must not stop the node; count and log it
             self.rejected["handler_error"] += 1
             log.exception("%s: handler for 0x%03x failed", self.name, msg.arbitration_id)
 
+    def acceptance_filters(self) -> list[dict]:
+        """python-can `can_filters` passing exactly the ids this node has a handler for: what
+        its CAN controller's hardware acceptance filters would be programmed with.
+
+        The node does not apply them itself (a node test may well want to see every frame);
+        whoever wires the node to its bus does: `bus.set_filters(node.acceptance_filters())`.
+        Filtered frames never reach `on_frame`, so they count neither in `rx_frames` nor in
+        `rx_ignored` / `rejected`.
+        """
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(self.handlers)]
+
     # --- transmit side ----------------------------------------------------------------------------
     def send(self, codec, values, now: float) -> bool:
         """Encode `values` (signal order) with `codec` and send; failures are counted, not raised."""
-        msg = codec.message_seq(values, timestamp=now)
+        msg = codec.message_seq(values, now)
         if codec.saturated:
             self.tx_saturations += 1
         try:

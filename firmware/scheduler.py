@@ -53,7 +53,7 @@ class Task:
     __slots__ = ("name", "period_ns", "phase_ns", "fn", "index", "k", "deadline_ns", "enabled",
                  "on_overrun", "ticks", "overruns", "skipped", "cpu_overruns", "errors",
                  "exec_ns_total", "exec_ns_max", "late_ns_max", "_late", "_late_n",
-                 "cpu_ns_total", "cpu_ns_max", "cpu_measured")
+                 "cpu_ns_total", "cpu_ns_max", "cpu_measured", "_late_cap")
 
     def __init__(self, name: str, period_ns: int, phase_ns: int, fn: Callable[[float], object],
                  index: int, on_overrun: Callable[[int], None] | None, samples: int):
@@ -78,6 +78,7 @@ class Task:
         self.cpu_ns_max = 0
         self.cpu_measured = False
         self._late = array("q", bytes(8 * samples))  # ring of the last `samples` lateness values
+        self._late_cap = samples
         self._late_n = 0
 
     @property
@@ -240,81 +241,94 @@ class Scheduler:
             raise ValueError("run_until(inf) with no tasks would never return")
         self._stop = False
         self._running = True
-        clock = self.clock
         heap = self._heap
-        now_ns = clock.now_ns
+        # the hot loop: everything it touches per tick is a local name
+        limit = math.inf if end_ns is None else end_ns
+        now_ns = self.clock.now_ns
+        wait_ns = getattr(self.clock, "wait_ns", None)
+        if wait_ns is None:  # a clock without the combined call
+            sleep_until_ns = self.clock.sleep_until_ns
+
+            def wait_ns(t_ns: int) -> int:
+                sleep_until_ns(t_ns)
+                return now_ns()
+        heappop, heappush = heapq.heappop, heapq.heappush
         perf = time.perf_counter_ns
         cpu = time.thread_time_ns if self.cpu_time else None
         catch = self.catch_exceptions
         try:
             while heap and not self._stop:
-                deadline, _, task = heap[0]
-                if end_ns is not None and deadline > end_ns:
+                deadline, index, task = heap[0]
+                if deadline > limit:
                     break
-                clock.sleep_until_ns(deadline)
-                heapq.heappop(heap)
-                if task.enabled:
-                    start = now_ns()
-                    late = start - deadline
-                    ring = task._late
-                    ring[task._late_n % len(ring)] = late
-                    task._late_n += 1
-                    if late > task.late_ns_max:
-                        task.late_ns_max = late
-                    if cpu is not None:
-                        u0 = cpu()
-                    c0 = perf()
-                    if catch:
-                        try:
-                            task.fn(start / _NS)
-                        except Exception:
-                            task.errors += 1
-                            log.exception("task %s raised", task.name)
-                    else:
-                        try:
-                            task.fn(start / _NS)
-                        except BaseException:  # keep the task on its grid, then let it propagate
-                            task.k += 1
-                            task.deadline_ns = task.phase_ns + task.k * task.period_ns
-                            heapq.heappush(heap, (task.deadline_ns, task.index, task))
-                            raise
-                    c1 = perf()
-                    if cpu is not None:
-                        u = cpu() - u0
-                        task.cpu_ns_total += u
-                        if u > task.cpu_ns_max:
-                            task.cpu_ns_max = u
-                    end = now_ns()
-                    ex = c1 - c0
-                    task.ticks += 1
-                    task.exec_ns_total += ex
-                    if ex > task.exec_ns_max:
-                        task.exec_ns_max = ex
-                    if ex > task.period_ns:
-                        task.cpu_overruns += 1
-                    task.k += 1
-                    nxt = task.phase_ns + task.k * task.period_ns
-                    if end > nxt:  # overran its next deadline: count it, skip the missed slots
-                        task.overruns += 1
-                        missed = -(-(end - nxt) // task.period_ns)  # slots with deadline < end
-                        task.skipped += missed
-                        task.k += missed
-                        nxt = task.phase_ns + task.k * task.period_ns
-                        if task.on_overrun is not None:
-                            task.on_overrun(1)
+                start = wait_ns(deadline)
+                heappop(heap)
+                if not task.enabled:
+                    self._pass_paused(task, start)
+                    continue
+                late = start - deadline
+                task._late[task._late_n % task._late_cap] = late
+                task._late_n += 1
+                if late > task.late_ns_max:
+                    task.late_ns_max = late
+                if cpu is not None:
+                    u0 = cpu()
+                c0 = perf()
+                if catch:
+                    try:
+                        task.fn(start / _NS)
+                    except Exception:
+                        task.errors += 1
+                        log.exception("task %s raised", task.name)
                 else:
-                    task.k += 1
-                    nxt = task.phase_ns + task.k * task.period_ns
-                    cur = now_ns()
-                    if cur > nxt:  # keep a paused task's slots on the grid, never in the past
-                        task.k += -(-(cur - nxt) // task.period_ns)
-                        nxt = task.phase_ns + task.k * task.period_ns
+                    try:
+                        task.fn(start / _NS)
+                    except BaseException:  # keep the task on its grid, then let it propagate
+                        task.k += 1
+                        task.deadline_ns = task.phase_ns + task.k * task.period_ns
+                        heappush(heap, (task.deadline_ns, index, task))
+                        raise
+                c1 = perf()
+                if cpu is not None:
+                    u = cpu() - u0
+                    task.cpu_ns_total += u
+                    if u > task.cpu_ns_max:
+                        task.cpu_ns_max = u
+                end = now_ns()
+                ex = c1 - c0
+                task.ticks += 1
+                task.exec_ns_total += ex
+                if ex > task.exec_ns_max:
+                    task.exec_ns_max = ex
+                period = task.period_ns
+                if ex > period:
+                    task.cpu_overruns += 1
+                task.k += 1
+                nxt = deadline + period  # == phase_ns + k * period_ns
+                if end > nxt:  # overran its next deadline: count it, skip the missed slots
+                    task.overruns += 1
+                    missed = -(-(end - nxt) // period)  # slots with deadline < end
+                    task.skipped += missed
+                    task.k += missed
+                    nxt = task.phase_ns + task.k * period
+                    if task.on_overrun is not None:
+                        task.on_overrun(1)
                 task.deadline_ns = nxt
-                heapq.heappush(heap, (nxt, task.index, task))
+                heappush(heap, (nxt, index, task))
             if end_ns is not None and not self._stop:
-                clock.sleep_until_ns(end_ns)
+                self.clock.sleep_until_ns(end_ns)
         finally:
             self._running = False
+
+    def _pass_paused(self, task: Task, now: int) -> None:
+        """A paused task's slot passes: keep it on the grid, never in the past; back on the heap."""
+        task.k += 1
+        nxt = task.phase_ns + task.k * task.period_ns
+        if now > nxt:
+            task.k += -(-(now - nxt) // task.period_ns)
+            nxt = task.phase_ns + task.k * task.period_ns
+        task.deadline_ns = nxt
+        heapq.heappush(self._heap, (nxt, task.index, task))
 
     # --- statistics -------------------------------------------------------------------------------
     def stats(self) -> dict:

@@ -41,36 +41,59 @@ BUS_FAULTS = ("drop", "delay", "duplicate", "corrupt", "bus_off")
 
 
 class WireTap:
-    """Every frame on the bus, as seen by a passive listener: the log and the load figures."""
+    """Every frame on the bus, as seen by a passive listener: the log and the load figures.
+
+    On the lockstep bus the tap is a wire monitor (`LockstepBus.set_monitor`): the channel hands
+    it every frame as it completes and queues nothing for it, and the bits come from the
+    channel's exact statistics. On any other bus (virtual, socketcan: real time, `sim_interface`)
+    it receives frames like a node and works out each frame's length itself. Either way
+    `drain(now)` books the frames that ended by `now` at `now`: the same log and load figures.
+    """
 
     def __init__(self, bus: can.BusABC, bitrate: int):
         self.bus = bus
         self.bitrate = bitrate
         self.frames: list[can.Message] = []
         self.bits_total = 0
-        self._window: list[tuple[float, int]] = []
+        self._window: list[tuple[float, int]] = []   # (drain time, bits booked then)
         self._wstart = 0
         self._wbits = 0
         self.peak_pct = 0.0
+        set_monitor = getattr(bus, "set_monitor", None)
+        self._monitored = callable(set_monitor)
+        if self._monitored:
+            set_monitor(self.frames.append)
+            self._stats_bits = bus.stats.bits   # the channel's bit count at the last drain
 
     def drain(self, now: float) -> None:
-        recv = self.bus.recv
-        while True:
-            msg = recv(0.0)
-            if msg is None:
-                break
-            self.frames.append(msg)
-            b = frame_bits(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_remote_frame,
-                           msg.dlc)
+        if self._monitored:
+            bits = self.bus.stats.bits  # (runs the wire up to `now`: frames that ended by now)
+            b = bits - self._stats_bits
+            self._stats_bits = bits
+        else:
+            b = 0
+            recv = self.bus.recv
+            frames = self.frames
+            while True:
+                msg = recv(0.0)
+                if msg is None:
+                    break
+                frames.append(msg)
+                b += frame_bits(msg.arbitration_id, bytes(msg.data), msg.is_extended_id,
+                                msg.is_remote_frame, msg.dlc)
+        window = self._window
+        if b:  # one window entry per drain: its frames enter and leave the window together
             self.bits_total += b
-            self._window.append((now, b))
+            window.append((now, b))
             self._wbits += b
-        while self._wstart < len(self._window) and self._window[self._wstart][0] <= now - LOAD_WINDOW_S:
-            self._wbits -= self._window[self._wstart][1]
-            self._wstart += 1
-        if self._wstart > 4096:
-            del self._window[: self._wstart]
-            self._wstart = 0
+        start = self._wstart
+        while start < len(window) and window[start][0] <= now - LOAD_WINDOW_S:
+            self._wbits -= window[start][1]
+            start += 1
+        if start > 4096:
+            del window[:start]
+            start = 0
+        self._wstart = start
 
     def load_pct(self, now: float) -> float:
         span = min(LOAD_WINDOW_S, now) if now > 0 else LOAD_WINDOW_S
@@ -107,7 +130,10 @@ class Bench:
 
     def __init__(self, cfg: RobotConfig, scenario: Scenario, *, realtime: bool = False,
                  bus_spec: str | None = None, seed: int = 0, duration_s: float | None = None,
-                 spin_s: float | None = None):
+                 spin_s: float | None = None, sim_interface: str = "lockstep"):
+        """sim_interface: the python-can interface of a lockstep (simulated-time) run: the
+        lockstep bus (default; wire time and arbitration modelled), or "virtual" to measure
+        python-can's own in-process bus (frames arrive at once, no wire model)."""
         self.cfg = cfg
         self.scenario = scenario
         self.realtime = realtime
@@ -125,6 +151,7 @@ class Bench:
         if not realtime and get_channel(self.channel) is not None:
             self.channel = f"{cfg.bus.channel}-{next(_bench_ids)}"
         self.bus_spec = bus_spec
+        self.sim_interface = sim_interface
         # Bus faults act where a real one would: on each node's transceiver. Wrapping costs a
         # little per frame, so it is done only when the scenario schedules a bus fault.
         self._bus_faults = any(e.do in BUS_FAULTS for e in scenario.events)
@@ -144,6 +171,8 @@ class Bench:
     def _open(self, name: str) -> can.BusABC:
         if self.realtime:
             bus = open_bus(self.cfg.bus, spec=self.bus_spec)
+        elif self.sim_interface != "lockstep":
+            bus = can.Bus(interface=self.sim_interface, channel=self.channel)
         else:
             bus = can.Bus(interface="lockstep", channel=self.channel, clock=self.clock.now,
                           bitrate=self.cfg.bus.bitrate)
@@ -160,7 +189,7 @@ class Bench:
         return inj
 
     def shutdown(self) -> None:
-        for b in self._buses:
+        for b in [*self.injectors, *self._buses]:  # injectors do not own their buses
             try:
                 b.shutdown()
             except Exception:  # pragma: no cover - best effort on exit
@@ -214,18 +243,32 @@ class Bench:
     def run(self, progress=None) -> RunResult:
         """Run the scenario to its end (or duration_s); returns telemetry and figures."""
         cfg = self.cfg
+        # On the lockstep bus each firmware node's transceiver gets the acceptance filters of its
+        # CAN controller, as on the robot: a driver sees its setpoints, commands and the e-stop,
+        # not every frame (the channel applies them at delivery: a filtered frame costs nothing).
+        # Not on other interfaces: python-can's generic software filter drops a rejected frame
+        # inside recv(timeout=0) and returns None, which would end a node's poll early.
+        if not self.realtime and self.sim_interface == "lockstep":
+            for node in [self.controller] + self.drivers:
+                node.bus.set_filters(node.acceptance_filters())
         sched = Scheduler(self.clock)
         self.sched = sched
         # Tasks due at the same instant run in registration order: the plant first (physics up
         # to now), then the drivers (sample encoders, drive motors), then the controller, then
-        # the host and the observers.
-        sched.add("plant", cfg.plant.step_s, lambda now: self.plant.advance(now))
-        self._driver_tasks = list(self.drivers)
-        d_period = 1.0 / cfg.drivers.loop_rate_hz
-        for i in range(len(self.drivers)):
-            sched.add(f"driver{i}", d_period, self._driver_tick(i))
+        # the host and the observers. In real time the controller owns its deadline instead (on
+        # a robot the boards are not synchronised either): plant and drivers run half a period
+        # later, so the controller's lateness measures the clock, not the queue in front of it.
         c_period = 1.0 / cfg.controller.loop_rate_hz
-        sched.add_node(self.controller, c_period)
+        d_period = 1.0 / cfg.drivers.loop_rate_hz
+        offset = 0.5 * min(c_period, d_period) if self.realtime else 0.0
+        if self.realtime:
+            sched.add_node(self.controller, c_period)
+        sched.add("plant", cfg.plant.step_s, self.plant.advance, phase_s=offset)
+        self._driver_tasks = list(self.drivers)
+        for i in range(len(self.drivers)):
+            sched.add(f"driver{i}", d_period, self._driver_tick(i), phase_s=offset)
+        if not self.realtime:
+            sched.add_node(self.controller, c_period)
         sched.add("host", 1.0 / cfg.bus.protocol.command_rate_hz / 4, self.host.tick)
         pending = sorted(enumerate(self.scenario.events), key=lambda e: (e[1].at_s, e[0]))
         ends: list[tuple[float, int]] = []
@@ -233,15 +276,19 @@ class Bench:
         state = {"next": 0}
 
         def events(now: float) -> None:
-            while state["next"] < len(pending) and pending[state["next"]][1].at_s <= now + 1e-12:
-                _, ev = pending[state["next"]]
+            due = now + 1e-12
+            i = state["next"]
+            while i < len(pending) and pending[i][1].at_s <= due:
+                _, ev = pending[i]
                 self._apply_event(ev, now)
                 if ev.for_s is not None:
-                    ends.append((ev.at_s + ev.for_s, state["next"]))
-                state["next"] += 1
-            for item in [e for e in ends if e[0] <= now + 1e-12]:
-                ends.remove(item)
-                self._end_event(pending[item[1]][1])
+                    ends.append((ev.at_s + ev.for_s, i))
+                i += 1
+                state["next"] = i
+            if ends:  # (most ticks: nothing started, nothing to end)
+                for item in [e for e in ends if e[0] <= due]:
+                    ends.remove(item)
+                    self._end_event(pending[item[1]][1])
 
         sched.add("events", c_period, events)
         self._init_telemetry()
@@ -255,7 +302,7 @@ class Bench:
             wall = time.perf_counter() - t0
             self.shutdown()
         stats = sched.stats()
-        tel = {k: np.asarray(v, dtype=float) for k, v in self._tel.items()}
+        tel = self._telemetry()
         overruns = int(sum(s.get("overruns", 0) for s in stats["tasks"].values())) if "tasks" in stats else 0
         nodes = {"controller": self.controller.counters(),
                  **{f"driver{i}": d.counters() for i, d in enumerate(self.drivers)}}
@@ -266,55 +313,50 @@ class Bench:
                          overruns=overruns)
 
     def _driver_tick(self, i: int):
+        silent = self.silent            # both mutated in place by the events
+        tasks = self._driver_tasks
+
         def tick(now: float) -> None:
-            if i in self.silent:
+            if i in silent:
                 return
-            d = self._driver_tasks[i]
+            d = tasks[i]
             d.poll(now)
             d.tick(now)
         return tick
 
     # --- telemetry -----------------------------------------------------------------------------
+    #: telemetry columns: one value per sample ...
+    SCALAR_COLUMNS = ("t", "true_x", "true_y", "true_heading", "true_vx", "true_vy", "true_wz",
+                      "odom_x", "odom_y", "odom_heading", "odom_vx", "odom_vy", "odom_wz",
+                      "cmd_vx", "cmd_vy", "cmd_wz", "slip_residual", "state", "saturations",
+                      "bus_load_pct")
+    #: ... and one value per wheel per sample ((T, N) arrays)
+    WHEEL_COLUMNS = ("setpoints", "measured_wheel_speeds", "true_wheel_speeds", "wheel_slip", "currents")
+
     def _init_telemetry(self) -> None:
-        self._tel = {k: [] for k in (
-            "t", "true_x", "true_y", "true_heading", "true_vx", "true_vy", "true_wz",
-            "odom_x", "odom_y", "odom_heading", "odom_vx", "odom_vy", "odom_wz",
-            "cmd_vx", "cmd_vy", "cmd_wz", "slip_residual", "state", "saturations", "bus_load_pct")}
-        n = len(self.cfg.wheels)
-        for k in ("setpoints", "measured_wheel_speeds", "true_wheel_speeds", "wheel_slip", "currents"):
-            self._tel[k] = []
-        self._n = n
+        # one tuple per sample (cheaper than a list per column); columns are cut out at the end
+        self._rows: list[tuple] = []
+        self._wheel_rows: list[tuple] = []
+        self._n = len(self.cfg.wheels)
 
     def _sample(self, now: float) -> None:
-        self.tap.drain(now)
-        tr = self.plant.truth()
+        tap = self.tap
+        tap.drain(now)
+        x, y, heading, vx, vy, wz, speeds, slip, currents = self.plant.sample()
         c = self.controller
-        T = self._tel
-        T["t"].append(now)
-        T["true_x"].append(tr.x)
-        T["true_y"].append(tr.y)
-        T["true_heading"].append(tr.heading)
-        T["true_vx"].append(tr.vx)
-        T["true_vy"].append(tr.vy)
-        T["true_wz"].append(tr.wz)
         ox, oy, oh = c.odom_pose
-        T["odom_x"].append(ox)
-        T["odom_y"].append(oy)
-        T["odom_heading"].append(oh)
         tvx, tvy, twz = c.odom_twist
-        T["odom_vx"].append(tvx)
-        T["odom_vy"].append(tvy)
-        T["odom_wz"].append(twz)
         cvx, cvy, cwz = c.cmd_twist
-        T["cmd_vx"].append(cvx)
-        T["cmd_vy"].append(cvy)
-        T["cmd_wz"].append(cwz)
-        T["slip_residual"].append(c.slip_residual)
-        T["state"].append(c.state)
-        T["saturations"].append(c.saturation_events)
-        T["bus_load_pct"].append(self.tap.load_pct(now))
-        T["setpoints"].append(list(c.wheel_setpoints))
-        T["measured_wheel_speeds"].append(list(c.wheel_speeds))
-        T["true_wheel_speeds"].append(list(tr.wheel_speeds))
-        T["wheel_slip"].append(list(tr.slip))
-        T["currents"].append(list(tr.currents))
+        self._rows.append((now, x, y, heading, vx, vy, wz, ox, oy, oh, tvx, tvy, twz, cvx, cvy, cwz,
+                           c.slip_residual, c.state, c.saturation_events, tap.load_pct(now)))
+        self._wheel_rows.append((c.wheel_setpoints, c.wheel_speeds, speeds, slip, currents))
+
+    def _telemetry(self) -> dict[str, np.ndarray]:
+        """The samples as columns: a float array per scalar column, (T, N) per wheel column."""
+        if not self._rows:
+            return {k: np.asarray([], dtype=float) for k in self.SCALAR_COLUMNS + self.WHEEL_COLUMNS}
+        rows = np.array(self._rows, dtype=float)                # (T, scalar columns)
+        wheels = np.array(self._wheel_rows, dtype=float)        # (T, wheel columns, N)
+        tel = {k: np.ascontiguousarray(rows[:, j]) for j, k in enumerate(self.SCALAR_COLUMNS)}
+        tel.update({k: np.ascontiguousarray(wheels[:, j, :]) for j, k in enumerate(self.WHEEL_COLUMNS)})
+        return tel

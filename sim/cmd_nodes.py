@@ -10,7 +10,9 @@ Each runs until Ctrl-C / SIGTERM or --duration.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import math
 import signal
 import sys
@@ -29,10 +31,51 @@ def _config_args(p) -> None:
     p.add_argument("--stats", action="store_true", help="print loop and frame statistics as JSON on exit")
 
 
-def _open(cfg, spec):
+@contextlib.contextmanager
+def _quiet_python_can(args):
+    """Silence python-can's own log records while a bus is opened (unless -v).
+
+    A bus that cannot be opened raises BusError, which the CLI prints as one line; python-can also
+    logs the same failure at ERROR level ("Could not access SocketCAN device ..."), which would
+    make it two lines.
+    """
+    if getattr(args, "verbose", False):
+        yield
+        return
+    lg = logging.getLogger("can")
+    old = lg.level
+    lg.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        lg.setLevel(old)
+
+
+def _open(cfg, args):
     from bus.factory import open_bus
 
-    return open_bus(cfg.bus, spec=spec)
+    with _quiet_python_can(args):
+        return open_bus(cfg.bus, spec=args.bus)
+
+
+def _accept_only_own_frames(bus, node) -> None:
+    """Program the bus with the node's acceptance filters (SocketCAN: in the kernel).
+
+    The emulated drivers share one process but each has its own socket, as separate boards have
+    their own transceivers; without a filter every driver socket also receives every other
+    driver's feedback and all controller status traffic only to drop it, ~7x the useful receive
+    work, which is what costs on a slow host such as User-Mode Linux. (The controller keeps
+    seeing everything: its ControllerState.rejected counts foreign and malformed frames.)
+    Only where the interface filters below python-can (SocketCAN: the kernel): python-can's
+    software filtering makes a non-blocking recv() return None at the first rejected frame, so
+    a node draining its queue would stop early and see its setpoints a tick late.
+    """
+    try:
+        from can.interfaces.socketcan import SocketcanBus
+    except ImportError:  # pragma: no cover - python-can without socketcan support
+        return
+    if isinstance(bus, SocketcanBus):
+        bus.set_filters(node.acceptance_filters())
 
 
 def _run_realtime(sched, args, report) -> int:
@@ -56,7 +99,11 @@ def _run_realtime(sched, args, report) -> int:
 def _clock(args):
     from firmware.clock import RealClock
 
-    return RealClock() if args.spin_us is None else RealClock(spin_s=args.spin_us * 1e-6)
+    if args.spin_us is None:
+        return RealClock()
+    if not (args.spin_us >= 0 and math.isfinite(args.spin_us)):
+        raise ConfigError(f"--spin-us: must be >= 0, got {args.spin_us}")
+    return RealClock(spin_s=args.spin_us * 1e-6)
 
 
 # --- holocart controller ---------------------------------------------------------------------------
@@ -72,10 +119,11 @@ class controller:
         from firmware.scheduler import Scheduler
 
         cfg = load_robot(args.config, args.set)
-        bus = _open(cfg, args.bus)
+        clock = _clock(args)  # bad options fail before the bus is opened
+        bus = _open(cfg, args)
         try:
             node = MotionController(cfg, bus)
-            sched = Scheduler(_clock(args), catch_exceptions=True)
+            sched = Scheduler(clock, catch_exceptions=True)
             sched.add_node(node, 1.0 / cfg.controller.loop_rate_hz)
             print(f"holocart controller: {cfg.name} at {cfg.controller.loop_rate_hz:g} Hz on "
                   f"{bus.channel_info}; Ctrl-C stops", file=sys.stderr, flush=True)
@@ -98,14 +146,16 @@ class drivers:
         from sim.plant import Plant
 
         cfg = load_robot(args.config, args.set)
+        clock = _clock(args)  # bad options fail before the buses are opened
         plant = Plant(cfg)
         buses = []
         try:
             nodes = []
             for i in range(len(cfg.wheels)):  # one transceiver per driver, as separate boards
-                buses.append(_open(cfg, args.bus))
+                buses.append(_open(cfg, args))
                 nodes.append(MotorDriver(cfg, i, buses[-1], plant.ports[i]))
-            sched = Scheduler(_clock(args), catch_exceptions=True)
+                _accept_only_own_frames(buses[-1], nodes[-1])
+            sched = Scheduler(clock, catch_exceptions=True)
             sched.add("plant", cfg.plant.step_s, plant.advance)
             for d in nodes:
                 sched.add_node(d, 1.0 / cfg.drivers.loop_rate_hz, name=f"driver{d.node_id}")
@@ -131,10 +181,12 @@ def _host_bus(args):
 
     if args.config:
         cfg = load_robot(args.config)
-        return open_bus(cfg.bus, spec=args.bus), cfg.bus.protocol.command_rate_hz
+        with _quiet_python_can(args):
+            return open_bus(cfg.bus, spec=args.bus), cfg.bus.protocol.command_rate_hz
     if not args.bus:
         raise ConfigError("give --bus SPEC (e.g. socketcan:vcan0) or --config CONFIG")
-    return open_bus(BusConfig(), spec=args.bus), 50.0
+    with _quiet_python_can(args):
+        return open_bus(BusConfig(), spec=args.bus), 50.0
 
 
 def _host_args(p) -> None:

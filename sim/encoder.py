@@ -102,6 +102,8 @@ class Encoder:
 
     def read(self, wheel_angle: float) -> int:
         """What the hardware counter shows: 0 .. 2**bits - 1, wrapping."""
+        if self.mode is None and not self.noise_counts > 0.0:  # healthy and noiseless: count() inline
+            return (math.floor(self._k * wheel_angle) - self._offset) & self.mask
         c = self.count(wheel_angle)
         if self.mode != "dead":
             sigma = self.noise_counts

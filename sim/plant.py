@@ -107,15 +107,19 @@ class WheelPort:
         self._i = index
         self._motor = plant.motors[index]
         self._encoder = plant.encoders[index]
+        # a driver reads the counter every tick: the encoder's read and the plant's wheel
+        # angles (a list the plant updates in place) are bound once
+        self._read = self._encoder.read
+        self._theta = plant._theta
 
-    def set_current(self, amps: float) -> None:
+    def set_current(self, amps: float, _isfinite=math.isfinite) -> None:
         amps = float(amps)
-        if not math.isfinite(amps):
+        if not _isfinite(amps):
             raise ValueError(f"wheel {self._i}: commanded current must be finite, got {amps}")
         self._motor.i_cmd = amps
 
     def encoder_count(self) -> int:
-        return self._encoder.read(self._plant._theta[self._i])
+        return self._read(self._theta[self._i])
 
     def measured_current(self) -> float:
         return self._motor.current
@@ -253,6 +257,7 @@ class Plant:
 
         # --- floor friction
         self._floor = FrictionMap(pc.friction_mu, pc.arena.patches)
+        self._patches = bool(self._floor)   # the floor never changes; asked every substep
         self._override: float | None = None
         self._mu = [float(pc.friction_mu)] * n
 
@@ -303,30 +308,41 @@ class Plant:
 
     def advance(self, t: float) -> None:
         """Step until time >= t - 1e-12 (fixed steps; never a partial step)."""
-        while self._steps * self.step_s < t - 1e-12:
-            self.step()
+        step_s, dt, substeps, substep = self.step_s, self.dt, self.substeps, self._substep
+        while self._steps * step_s < t - 1e-12:
+            for _ in range(substeps):  # = self.step(), one call less per step
+                substep(dt)
+            self._steps += 1
 
     def truth(self) -> Truth:
-        body = self.body
-        px, py = body.position
-        vxw, vyw = body.velocity
-        ang = body.angle
-        c, s = math.cos(ang), math.sin(ang)
-        om = self._omega
-        bvx, bvy, bw = self._vb
-        slip = tuple(lx * bvx + ly * bvy + a * bw - cd * o
-                     for (_, _, lx, ly, a, cd, _), o in zip(self._geo, om))
+        x, y, heading, vx, vy, wz, speeds, slip, currents = self.sample()
         dt = self.dt
-        heading = math.remainder(ang, _TWO_PI)
         return Truth(
-            time=self.time, x=px, y=py, heading=math.pi if heading <= -math.pi else heading,
-            vx=c * vxw + s * vyw, vy=-s * vxw + c * vyw, wz=body.angular_velocity,
-            wheel_speeds=tuple(om), wheel_angles=tuple(self._theta), slip=slip,
-            currents=tuple(m.current for m in self.motors),
+            time=self.time, x=x, y=y, heading=heading, vx=vx, vy=vy, wz=wz,
+            wheel_speeds=speeds, wheel_angles=tuple(self._theta), slip=slip, currents=currents,
             wheel_torques=tuple(m.torque for m in self.motors),
             normal_loads=tuple(self._loads),
             friction_forces=tuple(p / dt for p in self._impulse),
             mu=tuple(self._mu))
+
+    def sample(self) -> tuple:
+        """The part of truth() the bench logs every controller tick, without building a Truth:
+        (x, y, heading, vx, vy, wz, wheel_speeds, slip, currents), values identical to truth()'s.
+        Reads the chassis through the cheap body accessors (see _body_io)."""
+        h, get_v, get_w, get_a, _, _, get_p = self._io
+        pos = get_p(h)
+        vel = get_v(h)
+        vxw, vyw = vel.x, vel.y
+        ang = get_a(h)
+        c, s = math.cos(ang), math.sin(ang)
+        om = self._omega
+        bvx, bvy, bw = self._vb
+        slip = tuple([lx * bvx + ly * bvy + a * bw - cd * o
+                      for (_, _, lx, ly, a, cd, _), o in zip(self._geo, om)])
+        heading = math.remainder(ang, _TWO_PI)
+        return (pos.x, pos.y, math.pi if heading <= -math.pi else heading,
+                c * vxw + s * vyw, -s * vxw + c * vyw, get_w(h),
+                tuple(om), slip, tuple([m.current for m in self.motors]))
 
     def set_encoder_fault(self, i: int, mode: str | None, level: float | None = None) -> None:
         """Encoder fault of wheel i: None | 'dead' | 'noise' (level: sigma in counts, default 3)
@@ -426,7 +442,7 @@ class Plant:
         drive = self._drive
 
         mu = self._mu
-        if self._override is None and self._floor:  # patches: mu under each wheel, every substep
+        if self._override is None and self._patches:  # patches: mu under each wheel, every substep
             pos = get_p(h)
             px, py = pos.x, pos.y
             mu_at = self._floor.mu_at
@@ -461,27 +477,32 @@ class Plant:
         else:
             lam = self.drive_solver.solve(s, bounds, self.friction_iterations + _DRIVE_SWEEPS)
 
-        fx = fy = 0.0
-        for i, ((rx, ry, rw), p) in enumerate(zip(self._resp, lam)):
+        # apply the impulses to the chassis and (unless prescribed) the wheels, then the angles
+        resp = self._resp
+        th = self._theta
+        transfer = self.load_transfer
+        fx = fy = 0.0  # the ground force on the chassis, for the load transfer
+        wresp = self._wresp if drive is None else None
+        for i in range(n):
+            p = lam[i]
+            rx, ry, rw = resp[i]
             vx += rx * p
             vy += ry * p
             w += rw * p
-            fx += geo[i][2] * p
-            fy += geo[i][3] * p
-        if drive is None:
-            for i, (wr, p) in enumerate(zip(self._wresp, lam)):
-                om[i] += wr * p
+            if transfer:
+                fx += geo[i][2] * p
+                fy += geo[i][3] * p
+            if wresp is not None:
+                om[i] += wresp[i] * p
+            th[i] += om[i] * dt
         self._impulse = lam
         self._vb = (vx, vy, w)
-        if self.load_transfer:
+        if transfer:
             st = self.static_loads
             for i, (p, q) in enumerate(self._lt):
                 v = st[i] + (p * fx + q * fy) / dt
                 loads[i] = v if v > 0.0 else 0.0
 
-        th = self._theta
-        for i in range(n):
-            th[i] += om[i] * dt
         set_v(h, (cs * vx - sn * vy, sn * vx + cs * vy))
         set_w(h, w)
         self.space.step(dt)

@@ -242,6 +242,18 @@ def test_message_seq_is_ready_to_send():
     assert t.message({"seq": 3}).data[7] == 3
 
 
+def test_message_seq_builds_the_same_message_as_the_constructor():
+    # message_seq fills a can.Message slot by slot (it is on every node's transmit path)
+    slots = [s for s in can.Message.__slots__ if s != "__weakref__"]
+    for c in PROTO:
+        vals = [0] * len(c.signals)
+        fast = c.message_seq(vals, timestamp=2.25)
+        ref = can.Message(arbitration_id=c.frame_id, is_extended_id=c.is_extended_id,
+                          data=c.encode_seq(vals), timestamp=2.25)
+        assert {s: getattr(fast, s) for s in slots} == {s: getattr(ref, s) for s in slots}
+        assert type(fast.data) is bytearray and fast.equals(ref)
+
+
 # --- classification of bad frames ----------------------------------------------------------------
 
 @pytest.mark.parametrize("msg, reason", [

@@ -180,6 +180,48 @@ def test_can_filters(clock):
     assert [m.arbitration_id for m in _drain(rx)] == [0x100]
 
 
+def test_filter_and_membership_changes_apply_to_the_next_frame(clock):
+    # who receives what is cached per (sender, id); every change must invalidate that cache
+    tx, rx = _bus(clock), _bus(clock)
+    tx.send(_msg(0x081))
+    clock.set(0.001)
+    assert [m.arbitration_id for m in _drain(rx)] == [0x081]
+    rx.set_filters([{"can_id": 0x010, "can_mask": 0x7FF, "extended": False}])
+    late = _bus(clock)                      # joins after the route was made
+    tx.receive_own_messages = True          # now hears itself, too
+    tx.send(_msg(0x081))
+    tx.send(_msg(0x010))
+    clock.set(0.002)
+    assert [m.arbitration_id for m in _drain(rx)] == [0x010]
+    assert [m.arbitration_id for m in _drain(late)] == [0x010, 0x081]
+    assert [(m.arbitration_id, m.is_rx) for m in _drain(tx)] == [(0x010, False), (0x081, False)]
+    late.shutdown()
+    rx.set_filters(None)
+    tx.send(_msg(0x081))
+    clock.set(0.003)
+    assert [m.arbitration_id for m in _drain(rx)] == [0x081]
+
+
+def test_a_monitor_hears_every_frame_in_wire_order_and_queues_nothing(clock):
+    tx, rx, tap = _bus(clock), _bus(clock), _bus(clock)
+    heard = []
+    tap.set_monitor(heard.append)
+    for aid in (0x300, 0x010, 0x081):       # sent together: they go out by priority
+        tx.send(_msg(aid))
+    tap.send(_msg(0x7F0))                    # a monitor's own frames are on the wire too
+    clock.set(0.01)
+    got = _drain(rx)
+    assert [m.arbitration_id for m in heard] == [0x010, 0x081, 0x300, 0x7F0]
+    assert [m.arbitration_id for m in got] == [0x010, 0x081, 0x300, 0x7F0]
+    assert all(a is b for a, b in zip(heard, got))  # the one shared received copy
+    assert tap.recv(0) is None and tap.pending_rx() == 0
+    assert tap.stats.bits == sum(frame_bits(m.arbitration_id, m.data) for m in heard)
+    tap.set_monitor(None)                    # an ordinary receiver again
+    tx.send(_msg(0x020))
+    clock.set(0.02)
+    assert [m.arbitration_id for m in _drain(tap)] == [0x020] and len(heard) == 4
+
+
 def test_receivers_share_one_copy_and_the_sender_may_reuse_its_message(clock):
     tx, r1, r2 = _bus(clock), _bus(clock), _bus(clock)
     msg = _msg(0x81, bytearray(b"\x01" * 8))

@@ -195,7 +195,7 @@ class DriverLifecycle(RuleBasedStateMachine):
     @rule()
     def go_silent(self):
         """No frames for long enough to expire the watchdog and finish any ramp."""
-        self.rig.run(0.35)
+        self.rig.run(0.5)
         if self.state == "ENABLED":
             self.state = "DISABLED"
             self.errors.add("watchdog")
@@ -207,7 +207,9 @@ class DriverLifecycle(RuleBasedStateMachine):
             return
         assert self.drv.state_name == self.state
         assert set(self.drv.errors) == self.errors
-        if self.state != "ENABLED":
+        if self.drv.quick_stopping:  # braking after an e-stop (estop_mode: ramp): torque may flow
+            assert self.state == "FAULT" and self.errors == {"estop"}
+        elif self.state != "ENABLED":
             assert self.rig.motor.commanded_a == 0.0
 
     def _node(self, which: str) -> int:

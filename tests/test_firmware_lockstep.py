@@ -215,3 +215,26 @@ def test_lockstep_runs_are_deterministic():
             r.shutdown()
 
     assert run() == run()
+
+
+def test_acceptance_filters_let_each_node_see_only_its_frames_with_the_same_result():
+    def run(filtered: bool):
+        r = Robot("lockstep")
+        try:
+            if filtered:
+                for node in [r.ctl] + r.drivers:
+                    node.bus.set_filters(node.acceptance_filters())
+            r.command("ENABLE")
+            r.twist = (0.3, -0.2, 0.4)
+            r.run(0.5)
+            return r
+        finally:
+            r.shutdown()
+
+    plain, filtered = run(False), run(True)
+    assert filtered.ctl.odom_pose == plain.ctl.odom_pose
+    assert [d.position_counts for d in filtered.drivers] == [d.position_counts for d in plain.drivers]
+    for d, p in zip(filtered.drivers, plain.drivers):
+        assert {f["can_id"] for f in d.acceptance_filters()} == set(d.handlers)
+        assert d.rx_ignored == 0 < p.rx_ignored and not d.rejected
+        assert d.rx_frames == p.rx_frames - p.rx_ignored  # exactly the frames addressed to it

@@ -1,0 +1,554 @@
+"""The controller and driver nodes as separate processes on a real SocketCAN bus (vcan0).
+
+Issue 4: `holocart drivers` and `holocart controller`, unchanged, each in its own process, with
+`candump -L` as a third, driven by `holocart twist`; issue 6: the same driven by raw `cansend`
+frames only, then a driver process SIGKILLed (feedback-timeout FAULT within the configured
+timeout); `holocart estop` / `holocart reset`; a bus that does not exist.
+
+Run inside User-Mode Linux:
+``HOLOCART_REQUIRE_VCAN=1 .ci/uml-vcan python3 -m pytest -m vcan tests/test_nodes_vcan.py -q``.
+
+Every id, scale, enum value and fault bit comes from bus/holocart.dbc (``bus.codec.protocol()``)
+and every rate and timeout from the robot config loaded with the same ``--set`` overrides the
+nodes get (one cansend frame is also worked out by hand and checked against the codec). The
+verdicts come from the candump capture and its kernel timestamps, never from the test's own
+clock. No fixed sleeps: every wait polls the capture against a deadline (generous: everything is
+slow inside UML); the only sleeps pace the cansend stream. Every process is started through the
+``rig`` fixture, which kills whatever is still running on teardown.
+
+UML: syscalls are slow (~270 us per python-can frame) and one CPU is shared by all processes,
+so the nodes run at 100 Hz (see OVERRIDES) with plain sleeps (``--spin-us 0``), and the
+supervision timeouts that a scheduling hiccup of a starting process could trip are raised
+(feedback timeout 0.2 s, driver watchdog 0.3 s); the feedback-timeout test checks the FAULT
+against the configured value.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from bus.codec import protocol
+from firmware.config import load_robot
+from firmware.controller import parse_bit_list
+from firmware.driver import parse_error_bits
+
+pytestmark = pytest.mark.vcan
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "mecanum4.yaml"
+
+#: config overrides for UML: 100 Hz loops, a plant step to match, robust supervision timeouts
+OVERRIDES = {
+    "controller.loop_rate_hz": 100,
+    "drivers.loop_rate_hz": 100,
+    "drivers.feedback_rate_hz": 100,
+    "controller.odometry_rate_hz": 50,
+    "controller.state_rate_hz": 50,
+    "plant.step_s": 0.005,
+    "controller.feedback_timeout_s": 0.2,
+    "drivers.watchdog_timeout_s": 0.3,
+}
+SETS = [f"{k}={v}" for k, v in OVERRIDES.items()]
+NODE_ARGS = [a for s in SETS for a in ("--set", s)] + ["--spin-us", "0"]
+
+DEADLINE_S = 30.0           # any single wait (node start-up inside UML takes a few seconds)
+POLL_S = 0.05               # capture polling interval
+REL_TOL = 0.30              # odometry speed vs the commanded speed
+LATERAL_TOL_M = 0.03        # |cross-track| drift allowed (y when driving forward, x when sideways)
+HEADING_TOL_RAD = 0.05
+#: odometry may step back this much between two frames and still count as increasing: the drivers
+#: share one process with the plant, so a late driver tick inside UML makes a speed spike
+BACKSTEP_TOL_M = 0.002
+#: drivers' measured speeds, averaged over the settled window, vs their setpoints
+TRACK_REL_TOL, TRACK_ABS_TOL = 0.2, 0.2
+
+# `candump -L` line: "(1700000000.123456) vcan0 123#DEADBEEF"
+CANDUMP_LINE = re.compile(r"^\((\d+\.\d+)\)\s+(\S+)\s+([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#([0-9A-Fa-f]*)\s*$")
+
+P = protocol()
+CFG = load_robot(CONFIG, SETS)
+KIN = CFG.kinematics()
+NODE_IDS = [w.node_id for w in CFG.wheels]
+FEEDBACK = [P.node("DriverFeedback", i).name for i in NODE_IDS]
+#: the packed setpoint frames the controller of this robot sends, and the wheel slots in each
+SETPOINT_FRAMES = {
+    c.name: sorted(int(s.rpartition("_")[2]) for s in c.signal_names if s.startswith("speed_"))
+    for c in P.kind("WheelSetpoints")
+    if any(int(s.rpartition("_")[2]) < len(CFG.wheels) for s in c.signal_names if s.startswith("speed_"))
+}
+ST = P["ControllerState"]
+ST_STATE = {name: v for v, name in P.choices("ControllerState", "state").items()}
+FAULT_BIT = {name: 1 << bit for name, bit in parse_bit_list(ST.signal("fault").comment).items()}
+FB_STATE = {name: v for v, name in P.choices(FEEDBACK[0], "state").items()}
+DRV_ERR = parse_error_bits(P[FEEDBACK[0]].signal("error").comment)
+
+LOOP_S = 1.0 / CFG.controller.loop_rate_hz
+STATE_S = 1.0 / CFG.controller.state_rate_hz
+FB_TIMEOUT_S = CFG.controller.feedback_timeout_s
+#: how late a ControllerState frame may show a fault the controller detects: up to one loop period
+#: until the tick that sees it, one state period until the next ControllerState frame, and the
+#: same again for scheduling jitter of the 100 Hz loop
+REPORT_MARGIN_S = 2 * LOOP_S + 2 * STATE_S
+SANITY_LATENCY_S = 0.5
+#: DriverCommand.node value addressing every driver, from the DBC comment
+ALL_NODES = int(re.search(r"all\s*\(\s*node\s*=\s*(\d+)\s*\)", P["DriverCommand"].comment).group(1))
+
+
+def _tool(name: str) -> str:
+    path = shutil.which(name)
+    if path is None:
+        msg = f"{name} not found (apt-get install can-utils)"
+        if os.environ.get("HOLOCART_REQUIRE_VCAN", "") == "1":
+            pytest.fail(msg, pytrace=False)
+        pytest.skip(msg)
+    return path
+
+
+def _holocart() -> list[str]:
+    """The `holocart` console script next to this interpreter (or on PATH), else `python -m sim.cli`."""
+    here = Path(sys.executable).with_name("holocart")
+    if here.exists():
+        return [str(here)]
+    found = shutil.which("holocart")
+    return [found] if found else [sys.executable, "-m", "sim.cli"]
+
+
+def cansend_arg(name: str, **values) -> str:
+    """`cansend` frame text ("ID#DATA") of a DBC message, encoded by the codec."""
+    c = P[name]
+    return f"{c.frame_id:03X}#{c.encode(values).hex().upper()}"
+
+
+# --- the capture -----------------------------------------------------------------------------------
+
+class Capture:
+    """`candump -L` output (a file, read incrementally): frames as (kernel timestamp, id, data)."""
+
+    def __init__(self, path: Path, alive: Callable[[], None]):
+        self.path = path
+        self.alive = alive          # raises (pytest.fail) if a process of the rig died
+        self.count = 0
+        self.by_id: dict[int, tuple[list[float], list[bytes]]] = {}   # id -> (timestamps, data)
+        self.bad_lines: list[str] = []
+        self._f = None
+        self._buf = b""
+
+    def update(self) -> None:
+        if self._f is None:
+            if not self.path.exists():
+                return
+            self._f = open(self.path, "rb")
+        chunk = self._f.read()
+        if not chunk:
+            return
+        lines = (self._buf + chunk).split(b"\n")
+        self._buf = lines.pop()
+        for raw in lines:
+            line = raw.decode(errors="replace")
+            m = CANDUMP_LINE.match(line)
+            if m is None:
+                if line.strip():
+                    self.bad_lines.append(line)
+                continue
+            ts, data = self.by_id.setdefault(int(m.group(3), 16), ([], []))
+            ts.append(float(m.group(1)))
+            data.append(bytes.fromhex(m.group(4)))
+            self.count += 1
+
+    def close(self) -> None:
+        if self._f is not None:
+            self.update()
+            self._f.close()
+            self._f = None
+
+    def decoded(self, name: str, after: float = -1.0, before: float = math.inf) -> list[tuple[float, dict]]:
+        """(timestamp, {signal: value}) of every `name` frame with after < timestamp < before."""
+        c = P[name]
+        ts, data = self.by_id.get(c.frame_id, ((), ()))
+        out = []
+        for i in range(bisect.bisect_right(ts, after), bisect.bisect_left(ts, before)):
+            assert len(data[i]) == c.length, f"{name} frame with {len(data[i])} bytes at {ts[i]}"
+            out.append((ts[i], c.decode(data[i])))
+        return out
+
+    def wait_for(self, what: str, pred: Callable[[], object], timeout: float = DEADLINE_S):
+        """Poll the capture until pred() is truthy; return its value; fail after timeout."""
+        deadline = time.monotonic() + timeout
+        while True:
+            self.update()
+            got = pred()
+            if got:
+                return got
+            self.alive()
+            if time.monotonic() > deadline:
+                pytest.fail(f"timed out after {timeout} s waiting for {what} "
+                            f"({self.count} frames captured)", pytrace=False)
+            time.sleep(POLL_S)
+
+
+def first_state(cap: Capture, after: float, pred: Callable[[dict], bool]):
+    """First ControllerState frame after `after` that satisfies pred, or None."""
+    return next(((t, v) for t, v in cap.decoded(ST.name, after=after) if pred(v)), None)
+
+
+def last_frame_time(cap: Capture, name: str) -> float | None:
+    got = cap.decoded(name)
+    return got[-1][0] if got else None
+
+
+# --- the rig: candump, drivers, controller, host tools ----------------------------------------------
+
+class Rig:
+    def __init__(self, channel: str, tmp: Path):
+        self.channel = channel
+        self.bus = f"socketcan:{channel}"
+        self.tmp = tmp
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, Path] = {}
+        self.stopped: set[str] = set()   # processes the test ended on purpose
+        self.cap = Capture(tmp / "capture.log", self.check_alive)
+
+    def spawn(self, name: str, argv: list[str], stdout: Path | None = None) -> subprocess.Popen:
+        log = self.tmp / f"{name}.log"
+        self.logs[name] = log
+        with open(stdout or log, "wb") as out, open(log, "ab") as err:
+            p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out,
+                                 stderr=subprocess.STDOUT if stdout is None else err, cwd=ROOT)
+        self.procs[name] = p
+        return p
+
+    def output(self, name: str) -> str:
+        try:
+            return self.logs[name].read_text(errors="replace")
+        except (KeyError, OSError):
+            return ""
+
+    def check_alive(self) -> None:
+        for name, p in self.procs.items():
+            if p.poll() is not None and name not in self.stopped:
+                pytest.fail(f"{name} exited with {p.returncode}:\n{self.output(name)[-3000:]}", pytrace=False)
+
+    def start(self, drivers: bool = True) -> None:
+        """candump, then the nodes; returns once the capture shows each node's periodic frames."""
+        self.spawn("candump", [_tool("candump"), "-L", self.channel], stdout=self.cap.path)
+        if drivers:
+            self.spawn("drivers", _holocart() + ["drivers", str(CONFIG), "--bus", self.bus] + NODE_ARGS)
+        self.spawn("controller", _holocart() + ["controller", str(CONFIG), "--bus", self.bus] + NODE_ARGS)
+        need = [ST.name, *SETPOINT_FRAMES] + (FEEDBACK if drivers else [])
+        ids = {P[n].frame_id for n in need}
+        self.cap.wait_for(f"the nodes' frames {need}", lambda: ids <= self.cap.by_id.keys())
+
+    def cli(self, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+        r = subprocess.run(_holocart() + list(args), stdin=subprocess.DEVNULL, capture_output=True,
+                           text=True, timeout=timeout, cwd=ROOT)
+        assert r.returncode == 0, f"holocart {' '.join(args)} -> {r.returncode}:\n{r.stdout}\n{r.stderr}"
+        assert "Traceback" not in r.stderr, r.stderr
+        return r
+
+    def stop(self, name: str, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
+        """Signal one process and wait for it; returns its exit code."""
+        p = self.procs[name]
+        self.stopped.add(name)
+        if p.poll() is None:
+            p.send_signal(sig)
+            try:
+                p.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+                pytest.fail(f"{name} did not stop within {timeout} s of signal {sig}", pytrace=False)
+        return p.returncode
+
+    def stop_capture(self) -> None:
+        if "candump" in self.procs:
+            rc = self.stop("candump", signal.SIGINT)  # candump flushes its output on SIGINT
+            assert rc == 0, f"candump exited with {rc}: {self.output('candump')}"
+        self.cap.close()
+        assert not self.cap.bad_lines, f"unparsed candump lines: {self.cap.bad_lines[:5]}"
+
+    def close(self) -> None:
+        for name, p in self.procs.items():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT if name == "candump" else signal.SIGTERM)
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        self.cap.close()
+
+
+@pytest.fixture
+def rig(vcan_channel: str, tmp_path: Path):
+    r = Rig(vcan_channel, tmp_path)
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+# --- checks shared by the drives -----------------------------------------------------------------
+
+def check_setpoints(cap: Capture, t0: float, t1: float, expected: list[float], at_rate: bool = True) -> int:
+    """Every setpoint frame in (t0, t1) carries `expected` (rad/s per slot) within one wire LSB
+    (and, if at_rate, there are at least half as many as the loop rate gives)."""
+    n = 0
+    for name, slots in SETPOINT_FRAMES.items():
+        frames = cap.decoded(name, t0, t1)
+        assert frames, f"no {name} frames in ({t0}, {t1})"
+        assert not at_rate or len(frames) >= 0.5 * (t1 - t0) / LOOP_S, \
+            f"only {len(frames)} {name} frames in {t1 - t0:.2f} s at {1 / LOOP_S:g} Hz"
+        for t, v in frames:
+            for s in slots:
+                if s < len(expected):
+                    lsb = P[name].signal(f"speed_{s}").scale
+                    assert abs(v[f"speed_{s}"] - expected[s]) <= lsb + 1e-9, \
+                        f"{name}.speed_{s} = {v[f'speed_{s}']} at {t:.3f}, IK gives {expected[s]:.4f}"
+        n += len(frames)
+    return n
+
+
+def check_feedback(cap: Capture, t0: float, t1: float, expected: list[float]) -> None:
+    """Every driver reports ENABLED without errors in (t0, t1), at its rate, tracking its setpoint."""
+    for slot, name in enumerate(FEEDBACK):
+        frames = cap.decoded(name, t0, t1)
+        assert len(frames) >= 0.5 * (t1 - t0) * CFG.drivers.feedback_rate_hz, \
+            f"only {len(frames)} {name} frames in {t1 - t0:.2f} s"
+        assert all(v["state"] == FB_STATE["ENABLED"] and v["error"] == 0 for _, v in frames), \
+            f"{name}: {[v for _, v in frames if v['state'] != FB_STATE['ENABLED'] or v['error']][:3]}"
+        mean = sum(v["speed"] for _, v in frames) / len(frames)
+        assert abs(mean - expected[slot]) <= TRACK_REL_TOL * abs(expected[slot]) + TRACK_ABS_TOL, \
+            f"{name}: mean measured speed {mean:.3f} rad/s, setpoint {expected[slot]:.3f}"
+
+
+def check_odometry(cap: Capture, t0: float, t1: float, along: str, speed: float, across: str) -> None:
+    """OdomPose in (t0, t1): `along` grows at `speed` (±REL_TOL), monotonically; `across` and the
+    heading stay small over the whole capture up to t1."""
+    poses = cap.decoded("OdomPose", t0, t1)
+    assert len(poses) >= 0.5 * (t1 - t0) * CFG.controller.odometry_rate_hz, f"{len(poses)} OdomPose frames"
+    (ta, a), (tb, b) = poses[0], poses[-1]
+    rate = (b[along] - a[along]) / (tb - ta)
+    assert abs(rate - speed) <= REL_TOL * abs(speed), \
+        f"odometry {along} grew at {rate:.3f} m/s over {tb - ta:.2f} s, commanded {speed} m/s"
+    sign = 1 if speed > 0 else -1
+    back = min(sign * (q[along] - p[along]) for (_, p), (_, q) in zip(poses, poses[1:]))
+    assert back >= -BACKSTEP_TOL_M, f"odometry {along} stepped back by {-back} m"
+    for t, v in cap.decoded("OdomPose", before=t1):
+        assert abs(v[across]) <= LATERAL_TOL_M, f"odometry {across} = {v[across]} at {t:.3f}"
+        assert abs(v["heading"]) <= HEADING_TOL_RAD, f"odometry heading = {v['heading']} at {t:.3f}"
+
+
+def same_twist(v: dict, vx: float, vy: float, wz: float) -> bool:
+    """A decoded TwistCommand carries this body twist (to half a wire LSB)."""
+    c = P["TwistCommand"]
+    return (v["frame"] == P.value(c.name, "frame", "BODY")
+            and all(abs(v[k] - want) <= 0.5 * c.signal(k).scale
+                    for k, want in (("vx", vx), ("vy", vy), ("wz", wz))))
+
+
+def settle_time(vx: float, vy: float) -> float:
+    """Time from the first twist until the acceleration limit has reached it, plus a few ticks."""
+    return (vx * vx + vy * vy) ** 0.5 / CFG.controller.max_linear_accel_m_s2 + 5 * LOOP_S + 0.2
+
+
+# --- issue 4: the nodes as separate processes, driven by `holocart twist` -----------------------------
+
+def test_nodes_in_separate_processes_drive_a_twist(rig: Rig) -> None:
+    vx, for_s, rate = 0.3, 2.0, 20.0
+    rig.start(drivers=True)
+    r = rig.cli("twist", f"{vx}", "0", "0", "--for", f"{for_s:g}", "--bus", rig.bus, "--rate", f"{rate:g}")
+    assert "(0 failed)" in r.stderr, r.stderr
+    cap = rig.cap
+    tw_end = cap.wait_for("the last TwistCommand", lambda: last_frame_time(cap, "TwistCommand"))
+    # the stream is over: wait until the controller reports the command timeout (the robot stops)
+    cap.wait_for("ControllerState.cmd_timeout after the stream",
+                 lambda: first_state(cap, tw_end, lambda v: v["cmd_timeout"] == 1))
+    for name in ("controller", "drivers"):  # a clean exit on SIGTERM
+        assert rig.stop(name) == 0, rig.output(name)
+        assert "Traceback" not in rig.output(name), rig.output(name)
+    rig.stop_capture()
+
+    # the host's frames
+    enables = cap.decoded("ControllerCommand")
+    assert [v["command"] for _, v in enables] == [P.value("ControllerCommand", "command", "ENABLE")]
+    t_enable = enables[0][0]
+    twists = cap.decoded("TwistCommand")
+    assert len(twists) == round(for_s * rate)
+    assert all(same_twist(v, vx, 0.0, 0.0) for _, v in twists), twists[:3]
+    t_first, t_last = twists[0][0], twists[-1][0]
+    assert t_enable <= t_first
+
+    # lifecycle: INACTIVE before the ENABLE, ACTIVE after it, never a fault
+    states = cap.decoded(ST.name)
+    assert all(v["fault"] == 0 and v["state"] != ST_STATE["FAULT"] for _, v in states), \
+        [v for _, v in states if v["fault"]][:3]
+    assert all(v["state"] == ST_STATE["INACTIVE"] for t, v in states if t < t_enable)
+    assert first_state(cap, t_enable, lambda v: v["state"] == ST_STATE["ACTIVE"]) is not None
+    assert all(v["state"] == ST_STATE["ACTIVE"] for t, v in states if t > t_first + 0.1)
+
+    # before the ENABLE: zero setpoints, drivers DISABLED
+    check_setpoints(cap, -1.0, t_enable, [0.0] * len(CFG.wheels), at_rate=False)
+    for name in FEEDBACK:
+        assert all(v["state"] == FB_STATE["DISABLED"] for _, v in cap.decoded(name, before=t_enable))
+
+    # settled: setpoints are the IK of the commanded twist, drivers follow, odometry integrates it
+    expected = KIN.ik(vx, 0.0, 0.0)
+    w0, w1 = t_first + settle_time(vx, 0.0), t_last
+    assert w1 - w0 > 1.0
+    check_setpoints(cap, w0, w1, expected)
+    check_feedback(cap, w0, w1, expected)
+    check_odometry(cap, w0, w1, "x", vx, "y")
+    x_end = cap.decoded("OdomPose")[-1][1]["x"]
+    assert abs(x_end - vx * (t_last - t_first)) <= REL_TOL * vx * (t_last - t_first), \
+        f"travelled {x_end} m in a {t_last - t_first:.2f} s stream at {vx} m/s"
+
+
+# --- issue 6: raw cansend only; then the drivers die ---------------------------------------------------
+
+def test_cansend_drive_sideways_then_driver_loss_faults(rig: Rig) -> None:
+    cansend = _tool("cansend")
+    # 12.5 Hz: each cansend start costs ~16 ms of UML's single CPU, which the nodes need too
+    vy, n, rate = 0.2, 25, 12.5
+    # one frame worked out by hand from the DBC layout: vx = 0, vy = 200 * 0.001 = 0x00C8 (int16
+    # little endian in bytes 2-3), wz = 0, frame bit 48 = 0 (BODY), seq = 1 in byte 7
+    assert cansend_arg("TwistCommand", vx=0.0, vy=0.2, wz=0.0, frame="BODY", seq=1) == "100#0000C80000000001"
+    enable = cansend_arg("ControllerCommand", command="ENABLE")
+
+    rig.start(drivers=True)
+    cap = rig.cap
+    subprocess.run([cansend, rig.channel, enable], check=True, timeout=30)
+    t_enable = cap.wait_for("the ENABLE frame", lambda: last_frame_time(cap, "ControllerCommand"))
+    t_active, _ = cap.wait_for("ControllerState ACTIVE", lambda: first_state(
+        cap, t_enable, lambda v: v["state"] == ST_STATE["ACTIVE"]))
+
+    start = time.monotonic()
+    for k in range(n):  # one cansend process per frame, paced at `rate`
+        time.sleep(max(0.0, start + k / rate - time.monotonic()))
+        frame = cansend_arg("TwistCommand", vx=0.0, vy=vy, wz=0.0, frame="BODY", seq=(k + 1) & 0xFF)
+        subprocess.run([cansend, rig.channel, frame], check=True, timeout=30)
+    cap.wait_for(f"{n} TwistCommand frames", lambda: len(cap.decoded("TwistCommand")) >= n)
+    twists = cap.decoded("TwistCommand")
+    t_first, t_last = twists[0][0], twists[-1][0]
+    cap.wait_for("ControllerState echoing the last seq",
+                 lambda: first_state(cap, t_last, lambda v: v["last_seq"] == n & 0xFF))
+    rig.check_alive()
+
+    rig.stop("drivers", signal.SIGKILL)
+    t_fault, fault = cap.wait_for("ControllerState FAULT", lambda: first_state(
+        cap, t_last, lambda v: v["state"] == ST_STATE["FAULT"]))
+    # a few more state frames: the FAULT is latched and nothing else happens
+    cap.wait_for("state frames after the FAULT", lambda: len(cap.decoded(ST.name, t_fault)) >= 5)
+    assert rig.stop("controller") == 0, rig.output("controller")
+    rig.stop_capture()
+
+    # the stream: as sent, at >= 10 Hz; the controller stayed ACTIVE without a fault until the kill
+    assert all(same_twist(v, 0.0, vy, 0.0) for _, v in twists), twists[:3]
+    assert [v["seq"] for _, v in twists] == [(k + 1) & 0xFF for k in range(n)]
+    assert (n - 1) / (t_last - t_first) >= 10.0, f"stream at {(n - 1) / (t_last - t_first):.1f} Hz"
+    assert all(v["state"] == ST_STATE["INACTIVE"] and v["fault"] == 0
+               for _, v in cap.decoded(ST.name, before=t_enable))
+    active = cap.decoded(ST.name, t_active - 1e-6, t_fault)
+    assert all(v["state"] == ST_STATE["ACTIVE"] and v["fault"] == 0 for _, v in active), active[:3]
+
+    # sideways to the left (REP-103: +y), x and heading stay near 0
+    expected = KIN.ik(0.0, vy, 0.0)
+    w0, w1 = t_first + settle_time(0.0, vy), t_last
+    check_setpoints(cap, w0, w1, expected)
+    check_feedback(cap, w0, w1, expected)
+    check_odometry(cap, w0, w1, "y", vy, "x")
+
+    # driver loss: FAULT with exactly the feedback-timeout bit, within the configured timeout
+    assert fault["fault"] == FAULT_BIT["feedback timeout"], f"fault bits {fault['fault']:#x}"
+    last = {name: cap.decoded(name)[-1][0] for name in FEEDBACK}
+    t_last_fb = max(last.values())
+    assert not any(cap.decoded(name, after=t_fault) for name in FEEDBACK), "feedback after the kill"
+    delay = t_fault - t_last_fb
+    assert delay <= FB_TIMEOUT_S + REPORT_MARGIN_S, \
+        f"FAULT reported {delay * 1e3:.1f} ms after the last DriverFeedback frame; feedback_timeout_s " \
+        f"= {FB_TIMEOUT_S * 1e3:g} ms + margin {REPORT_MARGIN_S * 1e3:g} ms"
+    assert t_fault - min(last.values()) >= FB_TIMEOUT_S - 1e-3, \
+        f"FAULT only {(t_fault - min(last.values())) * 1e3:.1f} ms after a driver went silent " \
+        f"(feedback_timeout_s = {FB_TIMEOUT_S * 1e3:g} ms)"
+    assert all(v["state"] == ST_STATE["FAULT"] and v["fault"] == fault["fault"]
+               for _, v in cap.decoded(ST.name, t_fault))
+    # in FAULT every setpoint is exactly 0 (a tick after the one that faulted)
+    for name, slots in SETPOINT_FRAMES.items():
+        after = cap.decoded(name, t_fault)
+        assert after and all(v[f"speed_{s}"] == 0.0 for _, v in after for s in slots), after[:3]
+
+
+# --- holocart estop / reset ------------------------------------------------------------------------
+
+def test_estop_and_reset_commands(rig: Rig) -> None:
+    rig.start(drivers=True)
+    cap = rig.cap
+    estop_bit = FAULT_BIT["e-stop"]
+
+    rig.cli("estop", "--bus", rig.bus)
+    t_estop = cap.wait_for("the EStop frame", lambda: last_frame_time(cap, "EStop"))
+    t_fault, v = cap.wait_for("ControllerState FAULT with the e-stop bit", lambda: first_state(
+        cap, t_estop, lambda v: v["state"] == ST_STATE["FAULT"] and v["fault"] & estop_bit))
+    assert v["fault"] == estop_bit, f"fault bits {v['fault']:#x}"
+    # the drivers got it too: FAULT with their e-stop error bit
+    cap.wait_for("DriverFeedback FAULT with the e-stop error", lambda: all(
+        any(v["state"] == FB_STATE["FAULT"] and v["error"] & DRV_ERR["estop"]
+            for _, v in cap.decoded(n, t_estop))
+        for n in FEEDBACK))
+
+    rig.cli("reset", "--bus", rig.bus)
+    resets = cap.wait_for("the RESET frame", lambda: cap.decoded("ControllerCommand"))
+    t_reset, cmd = resets[-1]
+    assert cmd["command"] == P.value("ControllerCommand", "command", "RESET")
+    t_back, _ = cap.wait_for("ControllerState INACTIVE after the reset", lambda: first_state(
+        cap, t_reset, lambda v: v["state"] == ST_STATE["INACTIVE"] and v["fault"] == 0))
+    # the controller cleared the drivers' errors: DISABLED, no error bits
+    cap.wait_for("DriverFeedback DISABLED without errors", lambda: all(
+        any(v["state"] == FB_STATE["DISABLED"] and v["error"] == 0 for _, v in cap.decoded(n, t_reset))
+        for n in FEEDBACK))
+    cap.wait_for("state frames after the reset", lambda: len(cap.decoded(ST.name, t_back)) >= 5)
+    rig.stop_capture()
+
+    states = cap.decoded(ST.name)
+    assert all(v["state"] == ST_STATE["INACTIVE"] and v["fault"] == 0 for t, v in states if t < t_estop)
+    assert all(v["state"] == ST_STATE["FAULT"] and v["fault"] == estop_bit
+               for t, v in states if t_fault <= t < t_reset)
+    assert all(v["state"] == ST_STATE["INACTIVE"] and v["fault"] == 0 for t, v in states if t >= t_back)
+    # the reset's side effect on the bus, in the order of the controller's transition table:
+    # DriverCommand(all, CLEAR_ERRORS), then (all, DISABLE), before the INACTIVE report
+    dcmd = [(v["node"], v["command"]) for _, v in cap.decoded("DriverCommand", t_reset, t_back)]
+    assert dcmd == [(ALL_NODES, P.value("DriverCommand", "command", "CLEAR_ERRORS")),
+                    (ALL_NODES, P.value("DriverCommand", "command", "DISABLE"))], dcmd
+    assert not cap.decoded("DriverCommand", before=t_reset)  # nothing else commanded the drivers
+    # Reported promptly. Normally within REPORT_MARGIN_S (measured: 1-20 ms), but the holocart
+    # process that sent the frame exits right then, and tearing a Python process down can stall
+    # all of UML for ~0.1 s: the bound here is a sanity bound, not a timing test.
+    assert t_fault - t_estop <= SANITY_LATENCY_S, f"e-stop reported after {(t_fault - t_estop) * 1e3:.1f} ms"
+    assert t_back - t_reset <= SANITY_LATENCY_S, f"reset reported after {(t_back - t_reset) * 1e3:.1f} ms"
+
+
+# --- a bus that does not exist ------------------------------------------------------------------------
+
+def test_missing_interface_is_a_one_line_error(vcan_channel: str) -> None:
+    with pytest.raises(OSError):
+        socket.if_nametoindex("nonexistent0")
+    r = subprocess.run(_holocart() + ["controller", str(CONFIG), "--bus", "socketcan:nonexistent0"],
+                       stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith("holocart: ") and "nonexistent0" in lines[0], lines[0]
+    assert "Traceback" not in r.stderr and r.stdout == ""
