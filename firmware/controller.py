@@ -63,19 +63,19 @@ from __future__ import annotations
 
 import logging
 import math
-import re
 import time
 from functools import partial
 
 import can
 
+from bus.codec import broadcast_node, comment_bits
 from firmware.dynamics import Dynamics, inertial_accel
 from firmware.kinematics import integrate_pose, limit_acceleration
 from firmware.node import Node, Periodic
 
 log = logging.getLogger(__name__)
 
-__all__ = ["MotionController", "StageStats", "parse_bit_list", "STAGES", "FAULT_KEYWORDS"]
+__all__ = ["MotionController", "StageStats", "STAGES", "FAULT_KEYWORDS"]
 
 #: tick stages, in order
 STAGES = ("rx_decode", "inputs", "odometry", "limits", "ik", "setpoints", "transmit")
@@ -96,22 +96,6 @@ MAX_DT_PERIODS = 5.0
 ROLLING_DEADBAND_RAD_S = 0.1
 #: pending lifecycle commands kept between two ticks; more are dropped and counted
 MAX_PENDING_COMMANDS = 8
-
-_BIT_ITEM = re.compile(r"^\s*(\d+)\s+(.+?)\s*(?:\(.*\))?\s*\.?\s*$")
-_ALL_NODES = re.compile(r"all\s*\(\s*node\s*=\s*(\d+)\s*\)")
-
-
-def parse_bit_list(comment: str | None) -> dict[str, int]:
-    """{'e-stop': 0, 'feedback timeout': 1, ...} from a DBC comment 'Fault bits: 0 e-stop, 1 ...'."""
-    if not comment or ":" not in comment:
-        raise ValueError(f"no bit list in DBC comment {comment!r}")
-    out = {}
-    for part in comment.split(":", 1)[1].split(","):
-        m = _BIT_ITEM.match(part)
-        if m:
-            out[m.group(2).lower()] = int(m.group(1))
-    return out
-
 
 class StageStats:
     """Per-stage tick timing: count, total and max in ns; read with as_dict() (microseconds)."""
@@ -190,7 +174,7 @@ class MotionController(Node):
         except KeyError as exc:
             raise ValueError(f"{st.name}.state VAL_ table lacks {exc}") from None
         self.state_names = {v: k for k, v in states.items()}
-        bits = parse_bit_list(st.signal("fault").comment)
+        bits = comment_bits(st.signal("fault").comment)
         self.fault_masks: dict[str, int] = {}
         for key, phrase in FAULT_KEYWORDS.items():
             if phrase not in bits:
@@ -220,10 +204,7 @@ class MotionController(Node):
         self.DRV_ENABLE = proto.value(dcmd.name, "command", "ENABLE")
         self.DRV_DISABLE = proto.value(dcmd.name, "command", "DISABLE")
         self.DRV_CLEAR = proto.value(dcmd.name, "command", "CLEAR_ERRORS")
-        m = _ALL_NODES.search(dcmd.comment or "")
-        if m is None:
-            raise ValueError(f"{dcmd.name}: the DBC comment does not say which node value means 'all'")
-        self._all_nodes = int(m.group(1))
+        self._all_nodes = broadcast_node(dcmd.comment)
 
         tw = proto["TwistCommand"]
         self._tw_i = tuple(tw.signal_names.index(s) for s in ("vx", "vy", "wz", "frame", "seq"))

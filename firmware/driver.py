@@ -68,7 +68,6 @@ from __future__ import annotations
 
 import logging
 import math
-import re
 from collections import deque
 from functools import partial
 from operator import itemgetter
@@ -76,6 +75,7 @@ from typing import NamedTuple
 
 import can
 
+from bus.codec import broadcast_node, comment_bits
 from firmware.node import Node, Periodic
 
 log = logging.getLogger(__name__)
@@ -110,23 +110,13 @@ ERROR_KEYWORDS = {
     "estop": "e-stop",
 }
 
-_BIT_ITEM = re.compile(r"^\s*(\d+)\s+(.+?)\s*(?:\(.*\))?\s*\.?\s*$")
-_ALL_NODES = re.compile(r"all\s*\(\s*node\s*=\s*(\d+)\s*\)")
-
-
 def parse_error_bits(comment: str | None) -> dict[str, int]:
     """{error name: mask} from a comment like 'Error bits: 0 over-current (...), 1 encoder loss, ...'.
 
     Raises ValueError if a name in ERROR_KEYWORDS has no bit or more than one (the DBC and the
     firmware disagree: fail at construction, never at run time).
     """
-    if not comment or ":" not in comment:
-        raise ValueError(f"DriverFeedback.error has no bit list in its DBC comment: {comment!r}")
-    items = []
-    for part in comment.split(":", 1)[1].split(","):
-        m = _BIT_ITEM.match(part)
-        if m:
-            items.append((int(m.group(1)), m.group(2).lower()))
+    items = [(bit, text) for text, bit in comment_bits(comment).items()]
     out = {}
     for name, word in ERROR_KEYWORDS.items():
         hits = [bit for bit, text in items if word in text]
@@ -212,10 +202,7 @@ class MotorDriver(Node):
         self.CMD_ENABLE = proto.value(cmd.name, "command", "ENABLE")
         self.CMD_DISABLE = proto.value(cmd.name, "command", "DISABLE")
         self.CMD_CLEAR_ERRORS = proto.value(cmd.name, "command", "CLEAR_ERRORS")
-        m = _ALL_NODES.search(cmd.comment or "")
-        if m is None:
-            raise ValueError(f"{cmd.name}: the DBC comment does not say which node value means 'all'")
-        self._all_nodes = int(m.group(1))
+        self._all_nodes = broadcast_node(cmd.comment)
 
         # setpoints: the packed group frame carrying speed_<slot> / torque_<slot>, and the
         # per-wheel frame of this node id. Both are accepted (both are addressed to this node).

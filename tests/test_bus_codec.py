@@ -278,3 +278,18 @@ def test_valid_frames_classify_as_none():
         msg = c.message_seq([0] * len(c.signals))
         assert PROTO.classify(msg) is None
         assert PROTO.decode_message(msg)[0] is c
+
+
+def test_bit_lists_and_the_broadcast_node_are_read_from_dbc_comments():
+    from bus.codec import broadcast_node, comment_bits
+
+    p = protocol()
+    faults = comment_bits(p["ControllerState"].signal("fault").comment)
+    assert faults["e-stop"] == 0 and faults["feedback timeout"] == 1 and len(set(faults.values())) == len(faults)
+    assert comment_bits("Error bits: 0 over-current (sustained), 3 watchdog expired (not latched).") == \
+        {"over-current": 0, "watchdog expired": 3}
+    assert broadcast_node(p["DriverCommand"].comment) == 0
+    with pytest.raises(ValueError, match="no bit list"):
+        comment_bits("just words")
+    with pytest.raises(ValueError, match="all"):
+        broadcast_node("no such phrase")

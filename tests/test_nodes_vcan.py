@@ -42,7 +42,7 @@ import pytest
 
 from bus.codec import protocol
 from firmware.config import load_robot
-from firmware.controller import parse_bit_list
+from bus.codec import comment_bits
 from firmware.driver import parse_error_bits
 
 pytestmark = pytest.mark.vcan
@@ -91,7 +91,7 @@ SETPOINT_FRAMES = {
 }
 ST = P["ControllerState"]
 ST_STATE = {name: v for v, name in P.choices("ControllerState", "state").items()}
-FAULT_BIT = {name: 1 << bit for name, bit in parse_bit_list(ST.signal("fault").comment).items()}
+FAULT_BIT = {name: 1 << bit for name, bit in comment_bits(ST.signal("fault").comment).items()}
 FB_STATE = {name: v for v, name in P.choices(FEEDBACK[0], "state").items()}
 DRV_ERR = parse_error_bits(P[FEEDBACK[0]].signal("error").comment)
 
