@@ -171,7 +171,6 @@ def _compile(msg: Any, specs: Sequence[SignalSpec]) -> tuple[Any, Any, str]:
         else:
             num = f"({v} - {sp.offset!r})" if sp.offset != 0 else v
             raw = f"_round({num} / {sp.scale!r})"
-        unmasked = raw
         if sp.wrap or sp.is_signed:
             raw = f"({raw} & {sp.mask})"
         if not sp.wrap:

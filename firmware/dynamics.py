@@ -7,7 +7,6 @@ thesis's A^-1 form (eq. 3.10-3.17). Plain floats per call; numpy only at constru
 
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import numpy as np

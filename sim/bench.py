@@ -14,7 +14,6 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import can
 import numpy as np

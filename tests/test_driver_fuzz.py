@@ -22,8 +22,8 @@ from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
 
 from bus.codec import protocol
-from fakes import FirstOrderMotor, RecordingBus
-from test_driver import BROADCAST, CFG, DT, Rig, config
+from fakes import FirstOrderMotor
+from test_driver import BROADCAST, DT, Rig, config
 
 P = protocol()
 N_FRAMES = 100_000

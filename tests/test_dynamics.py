@@ -9,26 +9,12 @@ from hypothesis import assume, given, strategies as st
 from firmware.dynamics import Dynamics, default_yaw_inertia, inertial_accel
 from firmware.kinematics import Kinematics, WheelGeometry, integrate_pose, rotate_to_body
 
-DEG = math.pi / 180.0
+from strategies import DEG, fl, geometries, good
 G = 9.80665
 
 
-def fl(lo, hi):
-    return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
 
 
-@st.composite
-def geometries(draw, min_n=3, max_n=8):
-    n = draw(st.integers(min_n, max_n))
-    return [WheelGeometry(draw(fl(-0.5, 0.5)), draw(fl(-0.5, 0.5)), draw(fl(-math.pi, math.pi)),
-                          draw(fl(-80 * DEG, 80 * DEG)), draw(fl(0.02, 0.15)))
-            for _ in range(n)]
-
-
-def good(wheels):
-    kin = Kinematics(wheels)
-    assume(kin.rank == 3 and kin.condition < 1e3)
-    return kin
 
 
 accel = st.tuples(fl(-5, 5), fl(-5, 5), fl(-20, 20))

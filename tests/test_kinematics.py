@@ -16,13 +16,11 @@ from firmware.kinematics import (
     wrap_angle,
 )
 
-DEG = math.pi / 180.0
+from strategies import DEG, fl, geometries, good
 SQ2 = math.sqrt(2.0)
 SQ3 = math.sqrt(3.0)
 
 
-def fl(lo, hi):
-    return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
 
 
 # ---------------------------------------------------------------- robots worked out by hand
@@ -226,18 +224,6 @@ def test_thesis_eq_5_7_as_printed_turns_the_wrong_way():
 
 
 # ---------------------------------------------------------------- properties, random robots
-@st.composite
-def geometries(draw, min_n=3, max_n=8):
-    n = draw(st.integers(min_n, max_n))
-    return [WheelGeometry(draw(fl(-0.5, 0.5)), draw(fl(-0.5, 0.5)), draw(fl(-math.pi, math.pi)),
-                          draw(fl(-80 * DEG, 80 * DEG)), draw(fl(0.02, 0.15)))
-            for _ in range(n)]
-
-
-def good(wheels):
-    kin = Kinematics(wheels)
-    assume(kin.rank == 3 and kin.condition < 1e3)
-    return kin
 
 
 twist = st.tuples(fl(-3, 3), fl(-3, 3), fl(-6, 6))
