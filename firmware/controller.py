@@ -327,10 +327,14 @@ class MotionController(Node):
         self.odom_discontinuities = 0
         self._odo_time: float | None = None
         # plausibility bound of a wheel's angle step between two integrations: twice the fastest
-        # the wheel can turn (commanded limit or the motor's free speed), plus 5 loop periods' worth
+        # the wheel can turn (commanded limit or the motor's free speed) over the time since the
+        # last integration plus a margin. The margin is the feedback timeout (at least 5 loop
+        # periods): samples of different wheels can be that far apart in the drivers' own time
+        # (a stalled host catching up) without the controller noticing, and only a step larger
+        # than any real motion, a rebooted driver counting from zero, is a discontinuity.
         top = max([self.max_wheel_speed] + [cfg.wheel_motor(i).free_speed_rad_s for i in range(n)])
         self._odo_jump_rad_s = 2.0 * top
-        self._odo_jump_rad = 2.0 * top * MAX_DT_PERIODS * self.period_s
+        self._odo_jump_rad = 2.0 * top * max(MAX_DT_PERIODS * self.period_s, cc.feedback_timeout_s)
         # command path
         self._tgt = (0.0, 0.0, 0.0)           # target twist after speed and wheel limits
         self._cvx = self._cvy = self._cwz = 0.0  # commanded twist after the acceleration limit

@@ -46,7 +46,7 @@ def summary_table(summary: dict) -> str:
             f"{'pose err m':>10} {'odom err m':>10} {'sat':>4}"]
     for r in summary["phases"]:
         rows.append(f"{r['phase']:<14} {r['frame']:<5} {_fmt3(r['commanded']):>22} {_fmt3(r['achieved']):>22} "
-                    f"{r['twist_error']:>9.3f} {r['pose_error_m']:>10.3f} {r['odometry_error_m']:>10.3f} "
+                    f"{r['twist_error']:>9.4f} {r['pose_error_m']:>10.3f} {r['odometry_error_m']:>10.3f} "
                     f"{r['saturation_events']:>4}")
     s = summary
     lat = s.get("loop", {})

@@ -789,6 +789,22 @@ def test_odometry_skips_a_position_jump_no_wheel_could_make():
     assert ctl.odom_discontinuities == 1
 
 
+def test_odometry_keeps_motion_that_arrives_late_after_a_host_stall():
+    # The drivers' samples reach the controller 45 ms of wheel motion apart in a single 2 ms
+    # step (a stalled host catching up): real motion, within the feedback timeout, so it is
+    # integrated, not mistaken for a rebooted driver (0.9 rad per wheel here: more than 2x the
+    # top wheel speed over a few loop periods would allow).
+    bus = recording_bus(maxlen=16)
+    ctl = MotionController(CFG, bus)
+    rates = ik(1.0, 0.0, 0.0)
+    for k in range(11):
+        _feed(ctl, bus, CFG, [w * k * 0.002 for w in rates], k * 0.002, rates)
+    x0 = ctl.odom_pose[0]
+    _feed(ctl, bus, CFG, [w * (0.020 + 0.045) for w in rates], 0.022, rates)
+    assert ctl.odom_discontinuities == 0
+    assert ctl.odom_pose[0] == pytest.approx(x0 + 1.0 * 0.045, abs=1e-3)
+
+
 def test_the_tick_path_works_in_plain_python_floats():
     r = Rig()
     r.command("ENABLE")
