@@ -254,21 +254,20 @@ class Bench:
         self.sched = sched
         # Tasks due at the same instant run in registration order: the plant first (physics up
         # to now), then the drivers (sample encoders, drive motors), then the controller, then
-        # the host and the observers. In real time each board keeps its own phase instead (on a
-        # robot they are not synchronised either): the controller owns its deadline and the
-        # drivers and the plant are spread over the period, so no deadline queues behind a
-        # pile of other work and the controller's lateness measures the clock.
+        # the host and the observers. In real time the controller owns its deadline instead (the
+        # boards of a robot are not synchronised either): plant and drivers run half a period
+        # later, so the controller's lateness measures the clock, not the queue in front of it.
+        # (One offset, not one per board: every distinct instant costs a wake-up and a spin.)
         c_period = 1.0 / cfg.controller.loop_rate_hz
         d_period = 1.0 / cfg.drivers.loop_rate_hz
         n = len(self.drivers)
-        spread = (lambda k: (k + 1) * d_period / (n + 2)) if self.realtime else (lambda k: 0.0)
+        offset = 0.5 * min(c_period, d_period) if self.realtime else 0.0
         if self.realtime:
             sched.add_node(self.controller, c_period)
-        sched.add("plant", cfg.plant.step_s, self.plant.advance,
-                  phase_s=(n + 1) * min(d_period, cfg.plant.step_s) / (n + 2) if self.realtime else 0.0)
+        sched.add("plant", cfg.plant.step_s, self.plant.advance, phase_s=offset)
         self._driver_tasks = list(self.drivers)
         for i in range(n):
-            sched.add(f"driver{i}", d_period, self._driver_tick(i), phase_s=spread(i))
+            sched.add(f"driver{i}", d_period, self._driver_tick(i), phase_s=offset)
         if not self.realtime:
             sched.add_node(self.controller, c_period)
         sched.add("host", 1.0 / cfg.bus.protocol.command_rate_hz / 4, self.host.tick)
