@@ -6,7 +6,8 @@
 - bus: send+recv per frame, lockstep vs virtual;
 - plant: one 4-wheel plant step (median, p99);
 - real time: the whole robot paced to the wall clock at 1 kHz for --rt-seconds: missed deadlines,
-  lateness p50/p99/p99.9 of the controller's loop, CPU share of the process.
+  lateness p50/p99/p99.9 of the controller's loop, CPU share of the process; then the controller
+  alone, as `holocart controller` runs it.
 Goals (issue 6): lockstep >= 50x real time; real time <= 0.1 % missed deadlines, p99 <= 50 us.
 """
 
@@ -78,6 +79,33 @@ def realtime(cfg, seconds: float) -> dict:
             "all_tasks_overruns": r.overruns}
 
 
+def controller_alone(cfg, seconds: float) -> dict:
+    """The motion controller by itself in real time, as `holocart controller` runs it (virtual bus,
+    no drivers: it stays INACTIVE and still runs its whole tick, sending zero setpoints)."""
+    import can
+
+    from firmware.clock import RealClock
+    from firmware.controller import MotionController
+    from firmware.scheduler import Scheduler
+
+    bus = can.Bus(interface="virtual", channel="holocart-perf-controller")
+    try:
+        sched = Scheduler(RealClock())
+        node = MotionController(cfg, bus)
+        sched.add_node(node, 1.0 / cfg.controller.loop_rate_hz)
+        t0, c0 = time.perf_counter(), time.process_time()
+        sched.run_until(seconds)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    finally:
+        bus.shutdown()
+    c = sched.stats()["tasks"]["controller"]
+    ticks = c["ticks"] + c["skipped"]
+    return {"seconds": seconds, "missed_deadlines": c["overruns"] + c["skipped"],
+            "missed_pct": 100.0 * (c["overruns"] + c["skipped"]) / ticks if ticks else 0.0,
+            "late_us_p50": c["late_us_p50"], "late_us_p99": c["late_us_p99"],
+            "late_us_p999": c["late_us_p999"], "cpu_share_pct": 100.0 * cpu / wall if wall > 0 else 0.0}
+
+
 def measure(args) -> dict:
     from bus.bench import bus_bench, codec_bench
     from firmware.config import load_robot
@@ -94,6 +122,7 @@ def measure(args) -> dict:
     res["plant"] = bench_plant_step(args.config, 20000)
     if args.rt_seconds > 0:
         res["realtime"] = realtime(cfg, args.rt_seconds)
+        res["realtime_controller_alone"] = controller_alone(cfg, args.rt_seconds)
     g = res["goals"] = {"lockstep_50x": res["lockstep"]["lockstep"]["real_time_factor"] >= 50.0,
                         "codec_2us": res["codec"]["ours_us_mean"] <= 2.0,
                         "lockstep_bus_5us": res["bus"]["lockstep_new_payload_us"] <= 5.0,
@@ -129,6 +158,12 @@ def format_results(r: dict) -> str:
                   f"{'  controller lateness p50 / p99 / p99.9':<46} {rt['late_us_p50']:>5.1f} / {rt['late_us_p99']:.1f} / "
                   f"{rt['late_us_p999']:.1f} µs  {'p99 <= 50':>10}  {ok('realtime_p99_50us')}",
                   f"{'  CPU share of one core':<46} {rt['cpu_share_pct']:>12.1f} %"]
+        a = r["realtime_controller_alone"]
+        lines += [f"{'controller alone (as holocart controller): missed':<46} {a['missed_deadlines']:>6} "
+                  f"({a['missed_pct']:.3f} %)",
+                  f"{'  lateness p50 / p99 / p99.9':<46} {a['late_us_p50']:>5.1f} / {a['late_us_p99']:.1f} / "
+                  f"{a['late_us_p999']:.1f} µs",
+                  f"{'  CPU share of one core':<46} {a['cpu_share_pct']:>12.1f} %"]
     return "\n".join(lines)
 
 

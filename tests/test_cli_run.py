@@ -139,3 +139,14 @@ def test_a_realtime_run_on_the_virtual_bus_paces_to_the_wall_clock(tmp_path):
     assert s["mode"] == "real time"
     assert 0.5 < s["real_time_factor"] <= 1.05   # paced: never faster than the wall clock
     assert s["frames"] > 1000
+
+
+def test_perf_measures_and_reports_every_figure_as_json(capsys):
+    assert main(["perf", "--sim-seconds", "0.2", "--repeat", "1", "--rt-seconds", "0", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["lockstep"]["lockstep"]["real_time_factor"] > 0 and r["lockstep"]["virtual"]["real_time_factor"] > 0
+    assert r["lockstep"]["lockstep"]["frames"] > 500
+    assert r["codec"]["ours_us_mean"] > 0 and r["codec"]["cantools_us_mean"] > 0
+    assert len(r["codec"]["per_message"]) >= 8          # one row per message kind of the DBC
+    assert r["plant"]["median_us"] > 0 and r["bus"]["lockstep_new_payload_us"] > 0
+    assert set(r["goals"]) == {"lockstep_50x", "codec_2us", "lockstep_bus_5us", "plant_30us"}
