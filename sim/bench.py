@@ -23,13 +23,13 @@ from bus.codec import protocol
 from bus.factory import open_bus
 from bus.faults import FaultInjector
 from firmware.clock import RealClock, SimClock
-from firmware.config import RobotConfig
+from firmware.config import ConfigError, RobotConfig
 from firmware.controller import MotionController
 from firmware.driver import MotorDriver
 from firmware.scheduler import Scheduler
 from sim.host import ScenarioHost
 from sim.plant import Plant
-from sim.scenario import Scenario
+from sim.scenario import Scenario, wheel_slot
 
 log = logging.getLogger(__name__)
 
@@ -162,6 +162,9 @@ class Bench:
         self.controller = MotionController(cfg, self._node_bus("controller"))
         self.host = ScenarioHost(scenario, self._node_bus("host"), cfg.bus.protocol.command_rate_hz)
         self.tap = WireTap(self._open("tap"), cfg.bus.bitrate)
+        for ev in scenario.events:  # fail before running, not at the event's time
+            if ev.wheel is not None:
+                self._wheel_slot(ev.wheel)
         self.silent: set[int] = set()
         self._tel: dict[str, list] = {}
         self.event_times: list[float] = []
@@ -196,9 +199,10 @@ class Bench:
 
     # --- events --------------------------------------------------------------------------------
     def _wheel_slot(self, ref) -> int:
-        if isinstance(ref, int):
-            return ref
-        return [w.name for w in self.cfg.wheels].index(ref)
+        slot = wheel_slot(ref, self.cfg)
+        if slot is None:  # load_scenario(path, robot) reports this with the file and line
+            raise ConfigError(f"scenario {self.scenario.name}: no wheel {ref!r} on {self.cfg.name}")
+        return slot
 
     def _apply_event(self, ev, now: float) -> None:
         d = ev.do
