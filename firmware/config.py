@@ -423,7 +423,7 @@ def _describe(model: type[BaseModel], err: dict) -> str:
         owner = _model_at(model, loc)
         hint = ""
         if owner is not None:
-            close = difflib.get_close_matches(str(key), list(owner.model_fields), n=1, cutoff=0.6)
+            close = difflib.get_close_matches(str(key), list(owner.model_fields), n=1, cutoff=0.75)
             if close:
                 hint = f" (did you mean '{close[0]}'?)"
         return f"unknown key '{key}'{hint}"
