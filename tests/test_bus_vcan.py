@@ -10,15 +10,14 @@ from __future__ import annotations
 import math
 import os
 import random
-import re
 import selectors
-import shutil
 import signal
 import subprocess
 import time
 
 import can
 import pytest
+from vcan_tools import CANDUMP_LINE, can_utils
 
 from bus.codec import protocol
 from bus.dbc import database
@@ -28,16 +27,6 @@ pytestmark = pytest.mark.vcan
 DEADLINE_S = 20.0
 PROBE_ID = 0x6A5  # not in the DBC: used to tell when candump listens, and to end a burst
 END_ID = 0x6A6
-CANDUMP = re.compile(r"^\((?P<ts>\d+\.\d+)\)\s+(?P<chan>\S+)\s+(?P<id>[0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#(?P<data>[0-9A-Fa-f]*)$")
-
-
-def _need(tool: str) -> str:
-    path = shutil.which(tool)
-    if path is None:
-        if os.environ.get("HOLOCART_REQUIRE_VCAN") == "1":
-            pytest.fail(f"{tool} not found (apt-get install can-utils)", pytrace=False)
-        pytest.skip(f"{tool} not found (apt-get install can-utils)")
-    return path
 
 
 def _socketcan(channel: str, ids=None) -> can.BusABC:
@@ -84,7 +73,7 @@ class _Candump:
     """``candump -L`` in the background, its lines read with deadlines (no sleeps)."""
 
     def __init__(self, channel: str):
-        self.proc = subprocess.Popen([_need("candump"), "-L", channel], stdout=subprocess.PIPE,
+        self.proc = subprocess.Popen([can_utils("candump"), "-L", channel], stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
         self.fd = self.proc.stdout.fileno()
         os.set_blocking(self.fd, False)
@@ -136,7 +125,7 @@ class _Candump:
 
 
 def _line_id(line: str) -> int | None:
-    m = CANDUMP.match(line)
+    m = CANDUMP_LINE.match(line)
     return int(m["id"], 16) if m else None
 
 
@@ -159,7 +148,7 @@ def test_candump_log_decodes_with_cantools_to_the_sent_values(vcan_channel):
     log = [ln for ln in dump.lines[start:] if _line_id(ln) not in (PROBE_ID, END_ID, None)]
     assert len(log) == len(burst)
     for (codec, values), line in zip(burst, log):
-        m = CANDUMP.match(line)
+        m = CANDUMP_LINE.match(line)
         assert m["chan"] == vcan_channel and int(m["id"], 16) == codec.frame_id
         decoded = db.decode_message(int(m["id"], 16), bytes.fromhex(m["data"]), decode_choices=False,
                                     scaling=True)
@@ -173,7 +162,7 @@ def test_cansend_twist_is_decoded_by_the_protocol_layer(vcan_channel):
     #   wz = 1.0 rad/s -> raw 1000 = 0x03E8 -> E8 03
     #   frame = 1 (FIELD) -> byte 6 = 01 ; seq = 7 -> byte 7 = 07
     proto = protocol()
-    cansend = _need("cansend")
+    cansend = can_utils("cansend")
     with _socketcan(vcan_channel, [0x100]) as rx:
         subprocess.run([cansend, vcan_channel, "100#F40106FFE8030107"], check=True, timeout=60,
                        capture_output=True)
@@ -186,7 +175,7 @@ def test_cansend_twist_is_decoded_by_the_protocol_layer(vcan_channel):
 
 def test_bad_frames_from_cansend_are_classified(vcan_channel):
     proto = protocol()
-    cansend = _need("cansend")
+    cansend = can_utils("cansend")
     cases = {"100#0102": "bad_dlc", "5A5#00": "unknown_id", "100#R": "remote", "00000100#0000000000000000": "extended"}
     with _socketcan(vcan_channel) as rx:
         for frame in cases:

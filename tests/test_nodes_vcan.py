@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import bisect
 import math
-import os
-import re
 import shutil
 import signal
 import socket
@@ -39,10 +37,11 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from vcan_tools import CANDUMP_LINE, can_utils
 
 from bus.codec import protocol
 from firmware.config import load_robot
-from bus.codec import comment_bits
+from bus.codec import broadcast_node, comment_bits
 from firmware.driver import parse_error_bits
 
 pytestmark = pytest.mark.vcan
@@ -76,7 +75,6 @@ BACKSTEP_TOL_M = 0.002
 TRACK_REL_TOL, TRACK_ABS_TOL = 0.2, 0.2
 
 # `candump -L` line: "(1700000000.123456) vcan0 123#DEADBEEF"
-CANDUMP_LINE = re.compile(r"^\((\d+\.\d+)\)\s+(\S+)\s+([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#([0-9A-Fa-f]*)\s*$")
 
 P = protocol()
 CFG = load_robot(CONFIG, SETS)
@@ -104,17 +102,7 @@ FB_TIMEOUT_S = CFG.controller.feedback_timeout_s
 REPORT_MARGIN_S = 2 * LOOP_S + 2 * STATE_S
 SANITY_LATENCY_S = 0.5
 #: DriverCommand.node value addressing every driver, from the DBC comment
-ALL_NODES = int(re.search(r"all\s*\(\s*node\s*=\s*(\d+)\s*\)", P["DriverCommand"].comment).group(1))
-
-
-def _tool(name: str) -> str:
-    path = shutil.which(name)
-    if path is None:
-        msg = f"{name} not found (apt-get install can-utils)"
-        if os.environ.get("HOLOCART_REQUIRE_VCAN", "") == "1":
-            pytest.fail(msg, pytrace=False)
-        pytest.skip(msg)
-    return path
+ALL_NODES = broadcast_node(P["DriverCommand"].comment)
 
 
 def _holocart() -> list[str]:
@@ -243,7 +231,7 @@ class Rig:
 
     def start(self, drivers: bool = True) -> None:
         """candump, then the nodes; returns once the capture shows each node's periodic frames."""
-        self.spawn("candump", [_tool("candump"), "-L", self.channel], stdout=self.cap.path)
+        self.spawn("candump", [can_utils("candump"), "-L", self.channel], stdout=self.cap.path)
         if drivers:
             self.spawn("drivers", _holocart() + ["drivers", str(CONFIG), "--bus", self.bus] + NODE_ARGS)
         self.spawn("controller", _holocart() + ["controller", str(CONFIG), "--bus", self.bus] + NODE_ARGS)
@@ -420,7 +408,7 @@ def test_nodes_in_separate_processes_drive_a_twist(rig: Rig) -> None:
 # --- issue 6: raw cansend only; then the drivers die ---------------------------------------------------
 
 def test_cansend_drive_sideways_then_driver_loss_faults(rig: Rig) -> None:
-    cansend = _tool("cansend")
+    cansend = can_utils("cansend")
     # 12.5 Hz: each cansend start costs ~16 ms of UML's single CPU, which the nodes need too
     vy, n, rate = 0.2, 25, 12.5
     # one frame worked out by hand from the DBC layout: vx = 0, vy = 200 * 0.001 = 0x00C8 (int16

@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import io
 import os
-import re
 import selectors
-import shutil
 import signal
 import subprocess
 import time
@@ -19,6 +17,7 @@ from collections.abc import Callable
 
 import can
 import pytest
+from vcan_tools import CANDUMP_LINE, can_utils
 from can.io import CanutilsLogReader
 
 pytestmark = pytest.mark.vcan
@@ -26,17 +25,6 @@ pytestmark = pytest.mark.vcan
 DEADLINE_S = 20.0  # per wait; a frame on vcan normally arrives in < 1 ms
 
 # `candump -L` line: "(1700000000.123456) vcan0 123#DEADBEEF"
-CANDUMP_LINE = re.compile(r"^\((\d+\.\d+)\) (\S+) ([0-9A-F]{3}|[0-9A-F]{8})#([0-9A-F]*)$")
-
-
-def _tool(name: str) -> str:
-    path = shutil.which(name)
-    if path is None:
-        msg = f"{name} not found (apt-get install can-utils)"
-        if os.environ.get("HOLOCART_REQUIRE_VCAN", "") == "1":
-            pytest.fail(msg, pytrace=False)
-        pytest.skip(msg)
-    return path
 
 
 def _bus(channel: str, *ids: int) -> can.BusABC:
@@ -74,7 +62,7 @@ def test_two_python_can_buses_exchange_a_frame(vcan_channel: str) -> None:
 
 
 def test_cansend_frame_reaches_python_can(vcan_channel: str) -> None:
-    cansend = _tool("cansend")
+    cansend = can_utils("cansend")
     with _bus(vcan_channel, 0x123) as rx:
         subprocess.run([cansend, vcan_channel, "123#DEADBEEF"], check=True, timeout=60, capture_output=True)
         got = _recv_id(rx, 0x123)
@@ -126,7 +114,7 @@ def _frame_id(line: str) -> int | None:
 
 
 def test_candump_captures_python_can_frame(vcan_channel: str) -> None:
-    candump = _tool("candump")
+    candump = can_utils("candump")
     probe_id, frame_id = 0x7A5, 0x456
     proc = subprocess.Popen(
         [candump, "-L", f"{vcan_channel},{probe_id:03X}:7FF,{frame_id:03X}:7FF"],
