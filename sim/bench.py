@@ -13,13 +13,12 @@ import itertools
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import can
 import numpy as np
 
 from bus.bits import frame_bits
-from bus.codec import protocol
 from bus.factory import open_bus
 from bus.faults import FaultInjector
 from firmware.clock import RealClock, SimClock
@@ -95,8 +94,8 @@ class WireTap:
         self._wstart = start
 
     def load_pct(self, now: float) -> float:
-        span = min(LOAD_WINDOW_S, now) if now > 0 else LOAD_WINDOW_S
-        pct = 100.0 * self._wbits / (self.bitrate * span) if span > 0 else 0.0
+        """Load over the last LOAD_WINDOW_S (reads low until the first window has filled)."""
+        pct = 100.0 * self._wbits / (self.bitrate * LOAD_WINDOW_S)
         if now >= LOAD_WINDOW_S - 1e-9:
             self.peak_pct = max(self.peak_pct, pct)
         return pct
@@ -117,7 +116,6 @@ class RunResult:
     nodes: dict
     start_pose: tuple[float, float, float]
     overruns: int = 0
-    extra: dict = field(default_factory=dict)
 
     @property
     def real_time_factor(self) -> float:
@@ -135,10 +133,12 @@ class Bench:
         python-can's own in-process bus (frames arrive at once, no wire model)."""
         self.cfg = cfg
         self.scenario = scenario
+        for ev in scenario.events:  # fail before opening anything, not at the event's time
+            if ev.wheel is not None:
+                self._wheel_slot(ev.wheel)
         self.realtime = realtime
         self.seed = seed
         self.duration_s = duration_s if duration_s is not None else scenario.duration_s
-        self.proto = protocol()
         if realtime:
             self.clock = RealClock() if spin_s is None else RealClock(spin_s=spin_s)
         else:
@@ -162,9 +162,6 @@ class Bench:
         self.controller = MotionController(cfg, self._node_bus("controller"))
         self.host = ScenarioHost(scenario, self._node_bus("host"), cfg.bus.protocol.command_rate_hz)
         self.tap = WireTap(self._open("tap"), cfg.bus.bitrate)
-        for ev in scenario.events:  # fail before running, not at the event's time
-            if ev.wheel is not None:
-                self._wheel_slot(ev.wheel)
         self.silent: set[int] = set()
         self._tel: dict[str, list] = {}
         self.event_times: list[float] = []
