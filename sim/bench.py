@@ -168,8 +168,8 @@ class Bench:
 
     # --- buses --------------------------------------------------------------------------------
     def _open(self, name: str) -> can.BusABC:
-        if self.realtime:
-            bus = open_bus(self.cfg.bus, spec=self.bus_spec)
+        if self.realtime:  # (the lockstep interface, if asked for, runs on the wall clock here)
+            bus = open_bus(self.cfg.bus, spec=self.bus_spec, clock=self.clock.now)
         elif self.sim_interface != "lockstep":
             bus = can.Bus(interface=self.sim_interface, channel=self.channel)
         else:
@@ -248,8 +248,11 @@ class Bench:
         # not every frame (the channel applies them at delivery: a filtered frame costs nothing).
         # Not on other interfaces: python-can's generic software filter drops a rejected frame
         # inside recv(timeout=0) and returns None, which would end a node's poll early.
-        if not self.realtime and self.sim_interface == "lockstep":
-            for node in [self.controller] + self.drivers:
+        from bus.lockstep import LockstepBus
+
+        for node in [self.controller] + self.drivers:
+            inner = getattr(node.bus, "inner", node.bus)  # behind a fault injector, if any
+            if isinstance(inner, LockstepBus):
                 node.bus.set_filters(node.acceptance_filters())
         sched = Scheduler(self.clock)
         self.sched = sched

@@ -131,10 +131,11 @@ def test_an_unknown_wheel_in_a_scenario_is_a_file_error(tmp_path, capsys):
     assert "events[0].wheel: no wheel 'middle'" in err and "front_left" in err
 
 
-def test_a_realtime_run_on_the_virtual_bus_paces_to_the_wall_clock(tmp_path):
+@pytest.mark.parametrize("bus", [[], ["--bus", "lockstep:rt"]], ids=["virtual", "lockstep"])
+def test_a_realtime_run_paces_to_the_wall_clock(tmp_path, bus):
     text = "name: rt\nphases:\n  - {name: forward, for_s: 0.5, twist: [0.3, 0.0, 0.0]}\n"
-    assert main(["run", MECANUM, "--realtime", "--scenario", write(tmp_path, text), "--out", str(tmp_path / "o"),
-                 "--no-plot"]) == 0
+    assert main(["run", MECANUM, "--realtime", *bus, "--scenario", write(tmp_path, text),
+                 "--out", str(tmp_path / "o"), "--no-plot"]) == 0
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["mode"] == "real time"
     assert 0.5 < s["real_time_factor"] <= 1.05   # paced: never faster than the wall clock
