@@ -34,7 +34,6 @@ what happened per kind.
 from __future__ import annotations
 
 import random
-import time
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -113,11 +112,7 @@ class FaultInjector(BusProxy):
     def __init__(self, inner: BusABC, seed: int = 0, clock: Callable[[], float] | None = None,
                  faults: Iterable[Fault] = (), own: bool = True):
         super().__init__(inner, own=own)
-        if clock is None:
-            clock = getattr(inner, "clock", None)
-            if not callable(clock):
-                clock = time.monotonic
-        self.clock = clock
+        self.clock = self._time_source(clock)
         self.seed = seed
         self.faults: list[Fault] = []
         self.counts: dict[str, int] = {k: 0 for k in KINDS}

@@ -13,7 +13,6 @@ one, else ``time.monotonic``); a frame is accounted at the moment it passes the 
 
 from __future__ import annotations
 
-import time
 from collections import deque
 from collections.abc import Callable
 
@@ -34,11 +33,7 @@ class LoadMeter(BusProxy):
             raise ValueError(f"window_s must be > 0, got {window_s}")
         self.window_s = float(window_s)
         self.bitrate = int(bitrate or getattr(inner, "bitrate", None) or 1_000_000)
-        if clock is None:
-            clock = getattr(inner, "clock", None)
-            if not callable(clock):
-                clock = time.monotonic
-        self.clock = clock
+        self.clock = self._time_source(clock)
         self.count_sent = count_sent
         self.count_received = count_received
         self.reset()

@@ -8,7 +8,8 @@ wrapped bus down too, unless it was created with ``own=False``.
 
 from __future__ import annotations
 
-from typing import Any
+import time
+from typing import Any, Callable
 
 import can
 from can import BusABC, BusState, Message
@@ -28,6 +29,12 @@ class BusProxy(BusABC):
     @property
     def inner(self) -> BusABC:
         return self._inner
+
+    def _time_source(self, clock: Callable[[], float] | None) -> Callable[[], float]:
+        """`clock` if given, else the wrapped bus's own clock (a lockstep bus), else monotonic."""
+        if clock is None:
+            clock = getattr(self._inner, "clock", None)
+        return clock if callable(clock) else time.monotonic
 
     def __getattr__(self, name: str) -> Any:
         # only called for attributes the proxy lacks; never recurse on our own slots
