@@ -30,6 +30,7 @@ float for the nodes.
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Protocol
 
@@ -39,6 +40,7 @@ __all__ = ["Clock", "SimClock", "RealClock", "DEFAULT_SPIN_S", "measure_lateness
 DEFAULT_SPIN_S = 200e-6
 
 _NS = 1_000_000_000
+_NEVER_SLEEP_NS = 1 << 62    # a spin longer than any wait: RealClock(spin_s=math.inf) polls
 
 
 def to_ns(t_s: float) -> int:
@@ -132,10 +134,13 @@ class RealClock:
     __slots__ = ("spin_s", "_spin_ns", "_t0")
 
     def __init__(self, spin_s: float = DEFAULT_SPIN_S):
+        """spin_s: busy-wait this long before each deadline; 0 only sleeps; `math.inf` never
+        sleeps (poll: a whole core, but no wake-up latency, which on a virtual machine whose idle
+        vCPU the hypervisor deschedules is what makes a loop late)."""
         if not spin_s >= 0.0:
             raise ValueError(f"spin_s must be >= 0, got {spin_s}")
         self.spin_s = float(spin_s)
-        self._spin_ns = to_ns(spin_s)
+        self._spin_ns = _NEVER_SLEEP_NS if math.isinf(spin_s) else to_ns(spin_s)
         self._t0 = time.monotonic_ns()
 
     def now_ns(self) -> int:
@@ -143,6 +148,10 @@ class RealClock:
 
     def now(self) -> float:
         return (time.monotonic_ns() - self._t0) / _NS
+
+    def restart(self) -> None:
+        """Make now 0 again: a run's time starts when its tasks do, not when setup began."""
+        self._t0 = time.monotonic_ns()
 
     def sleep_until_ns(self, t_ns: int) -> None:
         mono = time.monotonic_ns

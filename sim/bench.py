@@ -9,6 +9,7 @@ attributes for the report, never feeding anything back into the firmware.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 import math
@@ -25,6 +26,7 @@ from firmware.clock import RealClock, SimClock
 from firmware.config import ConfigError, RobotConfig
 from firmware.controller import MotionController
 from firmware.driver import MotorDriver
+from firmware.realtime import RealtimeOptions, policy
 from firmware.scheduler import Scheduler
 from sim.host import ScenarioHost
 from sim.plant import Plant
@@ -62,6 +64,11 @@ class WireTap:
         if self._monitored:
             set_monitor(self.frames.append)
             self._stats_bits = bus.stats.bits   # the channel's bit count at the last drain
+
+    def restart(self) -> None:
+        """The channel's statistics started over (a reset before the run): count from there."""
+        if self._monitored:
+            self._stats_bits = self.bus.stats.bits
 
     def drain(self, now: float) -> None:
         if self._monitored:
@@ -116,6 +123,7 @@ class RunResult:
     nodes: dict
     start_pose: tuple[float, float, float]
     overruns: int = 0
+    realtime_policy: dict | None = None   # what the host granted a real-time run (firmware.realtime)
 
     @property
     def real_time_factor(self) -> float:
@@ -127,16 +135,22 @@ class Bench:
 
     def __init__(self, cfg: RobotConfig, scenario: Scenario, *, realtime: bool = False,
                  bus_spec: str | None = None, seed: int = 0, duration_s: float | None = None,
-                 spin_s: float | None = None, sim_interface: str = "lockstep"):
+                 spin_s: float | None = None, sim_interface: str = "lockstep",
+                 rt: RealtimeOptions | None = None):
         """sim_interface: the python-can interface of a lockstep (simulated-time) run: the
         lockstep bus (default; wire time and arbitration modelled), or "virtual" to measure
-        python-can's own in-process bus (frames arrive at once, no wire model)."""
+        python-can's own in-process bus (frames arrive at once, no wire model).
+
+        rt: what to ask of the host in real time (scheduling, CPU, memory, GC; see
+        firmware.realtime). Default: only the GC, frozen after setup and off for the run, since
+        the bench keeps every frame and sample it makes until the end of the run anyway."""
         self.cfg = cfg
         self.scenario = scenario
         for ev in scenario.events:  # fail before opening anything, not at the event's time
             if ev.wheel is not None:
                 self._wheel_slot(ev.wheel)
         self.realtime = realtime
+        self.rt = rt if rt is not None else RealtimeOptions(collect=False)
         self.seed = seed
         self.duration_s = duration_s if duration_s is not None else scenario.duration_s
         if realtime:
@@ -240,38 +254,82 @@ class Bench:
     def _rebind_driver(self, i: int) -> None:
         self._driver_tasks[i] = self.drivers[i]
 
+    def _restart_clock(self) -> None:
+        """Real time starts at 0 when the tasks do; a lockstep channel on the wall clock starts
+        over with it (nothing has been sent yet, only its clock read)."""
+        from bus.lockstep import LockstepBus, reset_channel
+
+        self.clock.restart()
+        for b in self._buses:
+            if isinstance(b, LockstepBus):
+                reset_channel(b.channel_name)
+        self.tap.restart()
+
     def run(self, progress=None) -> RunResult:
         """Run the scenario to its end (or duration_s); returns telemetry and figures."""
+        # in real time, first ask the host for what firmware.realtime lists (lockstep needs none)
+        host = policy(self.rt) if self.realtime else contextlib.nullcontext()
+        try:
+            with host as granted:
+                for w in granted.warnings if granted else ():
+                    log.warning("real time: %s", w)
+                if self.realtime:  # the scenario's t = 0 is now, not when the bench was built
+                    self._restart_clock()
+                sched = self._schedule(progress)
+                t0 = time.perf_counter()
+                try:
+                    sched.run_until(self.duration_s)
+                finally:
+                    wall = time.perf_counter() - t0
+        finally:
+            self.shutdown()
+        stats = sched.stats()
+        tel = self._telemetry()
+        overruns = int(sum(s.get("overruns", 0) for s in stats["tasks"].values())) if "tasks" in stats else 0
+        nodes = {"controller": self.controller.counters(),
+                 **{f"driver{i}": d.counters() for i, d in enumerate(self.drivers)}}
         cfg = self.cfg
-        # On the lockstep bus each firmware node's transceiver gets the acceptance filters of its
-        # CAN controller, as on the robot: a driver sees its setpoints, commands and the e-stop,
-        # not every frame (the channel applies them at delivery: a filtered frame costs nothing).
+        return RunResult(telemetry=tel, frames=self.tap.frames, wall_s=wall, sim_s=self.duration_s,
+                         event_times=self.event_times, bus_bits=self.tap.bits_total,
+                         bus_load_peak_pct=self.tap.peak_pct, scheduler_stats=stats, nodes=nodes,
+                         start_pose=tuple(cfg.plant.initial_pose[:2]) + (math.radians(cfg.plant.initial_pose[2]),),
+                         overruns=overruns, realtime_policy=granted.as_dict() if granted else None)
+
+    def _schedule(self, progress) -> Scheduler:
+        """Every task of the run on one scheduler, in the order that makes an instant consistent."""
+        cfg = self.cfg
+        # On the lockstep bus each node's transceiver gets the acceptance filters of its CAN
+        # controller, as on the robot: a driver sees its setpoints, commands and the e-stop, the
+        # host the controller's state, not every frame (the channel applies them at delivery: a
+        # filtered frame costs nothing).
         # Not on other interfaces: python-can's generic software filter drops a rejected frame
         # inside recv(timeout=0) and returns None, which would end a node's poll early.
         from bus.lockstep import LockstepBus
 
-        for node in [self.controller] + self.drivers:
-            inner = getattr(node.bus, "inner", node.bus)  # behind a fault injector, if any
+        for node, bus in [(self.controller, self.controller.bus), *((d, d.bus) for d in self.drivers),
+                          (self.host, self.host.sender.bus)]:
+            inner = getattr(bus, "inner", bus)  # behind a fault injector, if any
             if isinstance(inner, LockstepBus):
-                node.bus.set_filters(node.acceptance_filters())
+                bus.set_filters(node.acceptance_filters())
         sched = Scheduler(self.clock)
         self.sched = sched
         # Tasks due at the same instant run in registration order: the plant first (physics up
         # to now), then the drivers (sample encoders, drive motors), then the controller, then
-        # the host and the observers. In real time the controller owns its deadline instead (the
-        # boards of a robot are not synchronised either): plant and drivers run half a period
-        # later, so the controller's lateness measures the clock, not the queue in front of it.
-        # (One offset, not one per board: every distinct instant costs a wake-up and a spin.)
+        # the host and the observers. In real time the controller goes first instead: it owns
+        # the deadline, so its lateness measures the clock, not the work queued in front of it;
+        # plant and drivers follow it in the same wake-up (every distinct instant costs a sleep
+        # and a spin), the plant stepping up to the drivers' instant in its fixed steps.
         c_period = 1.0 / cfg.controller.loop_rate_hz
         d_period = 1.0 / cfg.drivers.loop_rate_hz
         n = len(self.drivers)
-        offset = 0.5 * min(c_period, d_period) if self.realtime else 0.0
         if self.realtime:
             sched.add_node(self.controller, c_period)
-        sched.add("plant", cfg.plant.step_s, self.plant.advance, phase_s=offset)
+            sched.add("plant", max(cfg.plant.step_s, d_period), self.plant.advance)
+        else:
+            sched.add("plant", cfg.plant.step_s, self.plant.advance)
         self._driver_tasks = list(self.drivers)
         for i in range(n):
-            sched.add(f"driver{i}", d_period, self._driver_tick(i), phase_s=offset)
+            sched.add(f"driver{i}", d_period, self._driver_tick(i))
         if not self.realtime:
             sched.add_node(self.controller, c_period)
         sched.add("host", 1.0 / cfg.bus.protocol.command_rate_hz / 4, self.host.tick)
@@ -300,22 +358,7 @@ class Bench:
         sched.add("telemetry", c_period, self._sample)
         if progress is not None:
             sched.add("progress", 0.1, lambda now: progress(now, self.duration_s))
-        t0 = time.perf_counter()
-        try:
-            sched.run_until(self.duration_s)
-        finally:
-            wall = time.perf_counter() - t0
-            self.shutdown()
-        stats = sched.stats()
-        tel = self._telemetry()
-        overruns = int(sum(s.get("overruns", 0) for s in stats["tasks"].values())) if "tasks" in stats else 0
-        nodes = {"controller": self.controller.counters(),
-                 **{f"driver{i}": d.counters() for i, d in enumerate(self.drivers)}}
-        return RunResult(telemetry=tel, frames=self.tap.frames, wall_s=wall, sim_s=self.duration_s,
-                         event_times=self.event_times, bus_bits=self.tap.bits_total,
-                         bus_load_peak_pct=self.tap.peak_pct, scheduler_stats=stats, nodes=nodes,
-                         start_pose=tuple(cfg.plant.initial_pose[:2]) + (math.radians(cfg.plant.initial_pose[2]),),
-                         overruns=overruns)
+        return sched
 
     def _driver_tick(self, i: int):
         silent = self.silent            # both mutated in place by the events

@@ -18,6 +18,8 @@ import signal
 import sys
 
 from firmware.config import ConfigError, load_robot
+from firmware.realtime import policy
+from sim import rt_args
 
 
 def _config_args(p) -> None:
@@ -26,9 +28,8 @@ def _config_args(p) -> None:
     p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
                    help="override a config field, e.g. --set controller.loop_rate_hz=100 (repeatable)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until Ctrl-C)")
-    p.add_argument("--spin-us", type=float, help="real-time clock: busy-wait this long before each "
-                                                   "deadline (default: the measured setting, 0 = plain sleep)")
     p.add_argument("--stats", action="store_true", help="print loop and frame statistics as JSON on exit")
+    rt_args.add_arguments(p)
 
 
 @contextlib.contextmanager
@@ -78,32 +79,39 @@ def _accept_only_own_frames(bus, node) -> None:
         bus.set_filters(node.acceptance_filters())
 
 
-def _run_realtime(sched, args, report) -> int:
-    """Run a real-time scheduler until SIGINT/SIGTERM or --duration; print stats if asked."""
-    def stop(signum, frame):
-        sched.stop()
+def _run_realtime(build, clock, args, report, name: str) -> int:
+    """Under the host's real-time policy, build the scheduler (`build()`) and run it until
+    SIGINT/SIGTERM or --duration; print stats if asked. The clock restarts at 0 first: setup
+    (opening buses, freezing the GC) is not run time."""
+    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
+        raise ConfigError(f"--duration: must be > 0, got {args.duration}")
+    with policy(rt_args.options(args)) as granted:
+        for w in granted.warnings:
+            print(f"holocart {name}: warning: {w}", file=sys.stderr, flush=True)
+        clock.restart()
+        sched = build()
 
-    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
-            raise ConfigError(f"--duration: must be > 0, got {args.duration}")
-        sched.run_until(args.duration if args.duration is not None else math.inf)
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        def stop(signum, frame):
+            sched.stop()
+
+        old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            sched.run_until(args.duration if args.duration is not None else math.inf)
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
     if args.stats:
-        print(json.dumps({"scheduler": sched.stats(), **report()}, indent=2, default=float))
+        print(json.dumps({"scheduler": sched.stats(), "realtime": granted.as_dict(), **report()},
+                         indent=2, default=float))
     return 0
 
 
 def _clock(args):
     from firmware.clock import RealClock
 
-    if args.spin_us is None:
-        return RealClock()
-    if not (args.spin_us >= 0 and math.isfinite(args.spin_us)):
-        raise ConfigError(f"--spin-us: must be >= 0, got {args.spin_us}")
-    return RealClock(spin_s=args.spin_us * 1e-6)
+    spin = rt_args.spin_s(args)
+    rt_args.options(args)  # bad options fail before a bus is opened
+    return RealClock() if spin is None else RealClock(spin_s=spin)
 
 
 # --- holocart controller ---------------------------------------------------------------------------
@@ -123,11 +131,14 @@ class controller:
         bus = _open(cfg, args)
         try:
             node = MotionController(cfg, bus)
-            sched = Scheduler(clock, catch_exceptions=True)
-            sched.add_node(node, 1.0 / cfg.controller.loop_rate_hz)
+
+            def build():
+                sched = Scheduler(clock, catch_exceptions=True)
+                sched.add_node(node, 1.0 / cfg.controller.loop_rate_hz)
+                return sched
             print(f"holocart controller: {cfg.name} at {cfg.controller.loop_rate_hz:g} Hz on "
                   f"{bus.channel_info}; Ctrl-C stops", file=sys.stderr, flush=True)
-            return _run_realtime(sched, args, lambda: {"controller": node.counters()})
+            return _run_realtime(build, clock, args, lambda: {"controller": node.counters()}, "controller")
         finally:
             bus.shutdown()
 
@@ -155,10 +166,15 @@ class drivers:
                 buses.append(_open(cfg, args))
                 nodes.append(MotorDriver(cfg, i, buses[-1], plant.ports[i]))
                 _accept_only_own_frames(buses[-1], nodes[-1])
-            sched = Scheduler(clock, catch_exceptions=True)
-            sched.add("plant", cfg.plant.step_s, plant.advance)
-            for d in nodes:
-                sched.add_node(d, 1.0 / cfg.drivers.loop_rate_hz, name=f"driver{d.node_id}")
+
+            def build():
+                sched = Scheduler(clock, catch_exceptions=True)
+                # the plant steps up to each driver instant in its fixed steps: one wake-up per
+                # driver period (every distinct instant costs a sleep and a spin)
+                sched.add("plant", max(cfg.plant.step_s, 1.0 / cfg.drivers.loop_rate_hz), plant.advance)
+                for d in nodes:
+                    sched.add_node(d, 1.0 / cfg.drivers.loop_rate_hz, name=f"driver{d.node_id}")
+                return sched
             print(f"holocart drivers: {cfg.name}, {len(nodes)} drivers (node ids "
                   f"{', '.join(str(d.node_id) for d in nodes)}) at {cfg.drivers.loop_rate_hz:g} Hz on "
                   f"{buses[0].channel_info}; Ctrl-C stops", file=sys.stderr, flush=True)
@@ -167,7 +183,7 @@ class drivers:
                 t = plant.truth()
                 return {"drivers": {d.node_id: d.counters() for d in nodes},
                         "truth": {"x": t.x, "y": t.y, "heading": t.heading, "vx": t.vx, "vy": t.vy, "wz": t.wz}}
-            return _run_realtime(sched, args, report)
+            return _run_realtime(build, clock, args, report, "drivers")
         finally:
             for b in buses:
                 b.shutdown()

@@ -7,18 +7,28 @@
 - plant: one 4-wheel plant step (median, p99);
 - real time: the whole robot paced to the wall clock at 1 kHz for --rt-seconds: missed deadlines,
   lateness p50/p99/p99.9 of the controller's loop, CPU share of the process; then the controller
-  alone, as `holocart controller` runs it.
+  alone, as `holocart controller` runs it; then the machine's floor: the same clock and scheduler
+  with an empty task (what cyclictest measures), so a figure can be read against what this
+  machine allows at all. All three under the same host policy (firmware.realtime, the same
+  options as the node commands): by default polling (never sleeping) on the last CPU with memory
+  locked under the normal scheduler, the setting that keeps deadlines on a virtual machine
+  (measured in the README against sleep-and-spin and SCHED_FIFO).
+  A shared or virtual machine stalls in bursts, so the three run in --rt-rounds interleaved
+  rounds; each figure is the median round, and every round's misses are listed.
 Goals (issue 6): lockstep >= 50x real time; real time <= 0.1 % missed deadlines, p99 <= 50 us.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
 import statistics
 import time
 from pathlib import Path
+
+from sim import rt_args
 
 CONFIG = Path(__file__).resolve().parent.parent / "configs" / "mecanum4.yaml"
 
@@ -27,8 +37,11 @@ def add_arguments(p) -> None:
     p.add_argument("--config", default=str(CONFIG), help="robot config (default configs/mecanum4.yaml)")
     p.add_argument("--sim-seconds", type=float, default=5.0, help="simulated seconds per lockstep run")
     p.add_argument("--repeat", type=int, default=3, help="lockstep runs per bus (the median is reported)")
-    p.add_argument("--rt-seconds", type=float, default=10.0, help="length of the real-time run (0 skips it)")
+    p.add_argument("--rt-seconds", type=float, default=10.0, help="length of each real-time run (0 skips them)")
+    p.add_argument("--rt-rounds", type=int, default=3, help="interleaved rounds of the real-time runs (median reported)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
+    rt_args.add_arguments(p, lock_default=True, poll_default=True,
+                          cpu_help=" (default: the last CPU this process may use)")
 
 
 def machine() -> dict:
@@ -61,57 +74,91 @@ def lockstep(cfg, seconds: float, repeat: int) -> dict:
     return out
 
 
-def realtime(cfg, seconds: float) -> dict:
+def _loop_figures(stats: dict, seconds: float, wall: float, cpu: float) -> dict:
+    ticks = stats["ticks"] + stats["skipped"]
+    missed = stats["overruns"] + stats["skipped"]
+    return {"seconds": seconds, "ticks": stats["ticks"], "missed_deadlines": missed,
+            "missed_pct": 100.0 * missed / ticks if ticks else 0.0,
+            "late_us_p50": stats["late_us_p50"], "late_us_p99": stats["late_us_p99"],
+            "late_us_p999": stats["late_us_p999"], "late_us_max": stats["late_us_max"],
+            "cpu_share_pct": 100.0 * cpu / wall if wall > 0 else 0.0}
+
+
+def realtime(cfg, seconds: float, rt, spin_s) -> dict:
+    """The whole robot on the wall clock (the bench applies the host policy `rt` itself)."""
     from sim.bench import Bench
     from sim.scenario import demo
 
     t0, c0 = time.perf_counter(), time.process_time()
-    r = Bench(cfg, demo(), duration_s=seconds, realtime=True).run()
+    r = Bench(cfg, demo(), duration_s=seconds, realtime=True, rt=rt, spin_s=spin_s).run()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    c = r.scheduler_stats["tasks"]["controller"]
-    ticks = c["ticks"] + c["skipped"]
-    return {"seconds": seconds, "controller_rate_hz": cfg.controller.loop_rate_hz,
-            "ticks": c["ticks"], "missed_deadlines": c["overruns"] + c["skipped"],
-            "missed_pct": 100.0 * (c["overruns"] + c["skipped"]) / ticks if ticks else 0.0,
-            "late_us_p50": c["late_us_p50"], "late_us_p99": c["late_us_p99"],
-            "late_us_p999": c["late_us_p999"], "late_us_max": c["late_us_max"],
-            "cpu_share_pct": 100.0 * cpu / wall if wall > 0 else 0.0,
-            "all_tasks_overruns": r.overruns}
+    out = _loop_figures(r.scheduler_stats["tasks"]["controller"], seconds, wall, cpu)
+    out.update(controller_rate_hz=cfg.controller.loop_rate_hz, all_tasks_overruns=r.overruns,
+               policy=r.realtime_policy)
+    return out
 
 
-def controller_alone(cfg, seconds: float) -> dict:
+def _alone(seconds: float, rt, spin_s, add_task) -> dict:
+    """One task on a real-time scheduler under the host policy: its loop figures."""
+    from firmware.clock import RealClock
+    from firmware.realtime import policy
+    from firmware.scheduler import Scheduler
+
+    with policy(rt) as granted:
+        sched = Scheduler(RealClock() if spin_s is None else RealClock(spin_s=spin_s))
+        name = add_task(sched)
+        t0, c0 = time.perf_counter(), time.process_time()
+        sched.run_for(seconds)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    out = _loop_figures(sched.stats()["tasks"][name], seconds, wall, cpu)
+    out["policy"] = granted.as_dict()
+    return out
+
+
+def controller_alone(cfg, seconds: float, rt, spin_s) -> dict:
     """The motion controller by itself in real time, as `holocart controller` runs it (virtual bus,
     no drivers: it stays INACTIVE and still runs its whole tick, sending zero setpoints)."""
     import can
 
-    from firmware.clock import RealClock
     from firmware.controller import MotionController
-    from firmware.scheduler import Scheduler
 
     bus = can.Bus(interface="virtual", channel="holocart-perf-controller")
     try:
-        sched = Scheduler(RealClock())
-        node = MotionController(cfg, bus)
-        sched.add_node(node, 1.0 / cfg.controller.loop_rate_hz)
-        t0, c0 = time.perf_counter(), time.process_time()
-        sched.run_until(seconds)
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        def add(sched):
+            sched.add_node(MotionController(cfg, bus), 1.0 / cfg.controller.loop_rate_hz)
+            return "controller"
+        return _alone(seconds, rt, spin_s, add)
     finally:
         bus.shutdown()
-    c = sched.stats()["tasks"]["controller"]
-    ticks = c["ticks"] + c["skipped"]
-    return {"seconds": seconds, "missed_deadlines": c["overruns"] + c["skipped"],
-            "missed_pct": 100.0 * (c["overruns"] + c["skipped"]) / ticks if ticks else 0.0,
-            "late_us_p50": c["late_us_p50"], "late_us_p99": c["late_us_p99"],
-            "late_us_p999": c["late_us_p999"], "cpu_share_pct": 100.0 * cpu / wall if wall > 0 else 0.0}
+
+
+def machine_floor(cfg, seconds: float, rt, spin_s) -> dict:
+    """An empty task at the controller's rate: the lateness and misses of the clock alone."""
+    def add(sched):
+        sched.add("empty", 1.0 / cfg.controller.loop_rate_hz, lambda now: None)
+        return "empty"
+    return _alone(seconds, rt, spin_s, add)
+
+
+def _rt_options(args):
+    """The host policy of the real-time measurements: the options given, else the last CPU."""
+    opts = rt_args.options(args)
+    if not opts.cpus and hasattr(os, "sched_getaffinity"):
+        allowed = sorted(os.sched_getaffinity(0))
+        if len(allowed) > 1:
+            opts = dataclasses.replace(opts, cpus=(allowed[-1],))
+    return opts
 
 
 def measure(args) -> dict:
     from bus.bench import bus_bench, codec_bench
-    from firmware.config import load_robot
+    from firmware.config import ConfigError, load_robot
     from sim.plant_bench import bench_plant_step
 
     cfg = load_robot(args.config)
+    rt, spin = _rt_options(args), rt_args.spin_s(args)  # bad options fail before measuring
+    if args.rt_rounds < 1:
+        raise ConfigError(f"--rt-rounds: must be >= 1, got {args.rt_rounds}")
     res = {"machine": machine(), "config": cfg.name}
     res["lockstep"] = lockstep(cfg, args.sim_seconds, max(1, args.repeat))
     rows = codec_bench()
@@ -121,8 +168,14 @@ def measure(args) -> dict:
     res["bus"] = bus_bench()
     res["plant"] = bench_plant_step(args.config, 20000)
     if args.rt_seconds > 0:
-        res["realtime"] = realtime(cfg, args.rt_seconds)
-        res["realtime_controller_alone"] = controller_alone(cfg, args.rt_seconds)
+        rounds = [{"realtime": realtime(cfg, args.rt_seconds, dataclasses.replace(rt, collect=False), spin),
+                   "realtime_controller_alone": controller_alone(cfg, args.rt_seconds, rt, spin),
+                   "realtime_machine_floor": machine_floor(cfg, args.rt_seconds, rt, spin)}
+                  for _ in range(args.rt_rounds)]
+        for key in rounds[0]:  # the median round of each kind, by missed deadlines
+            runs = sorted((r[key] for r in rounds), key=lambda f: f["missed_pct"])
+            res[key] = runs[(len(runs) - 1) // 2]
+        res["realtime_rounds"] = [{k: r[k]["missed_pct"] for k in r} for r in rounds]
     g = res["goals"] = {"lockstep_50x": res["lockstep"]["lockstep"]["real_time_factor"] >= 50.0,
                         "codec_2us": res["codec"]["ours_us_mean"] <= 2.0,
                         "lockstep_bus_5us": res["bus"]["lockstep_new_payload_us"] <= 5.0,
@@ -158,13 +211,29 @@ def format_results(r: dict) -> str:
                   f"{'  controller lateness p50 / p99 / p99.9':<46} {rt['late_us_p50']:>5.1f} / {rt['late_us_p99']:.1f} / "
                   f"{rt['late_us_p999']:.1f} µs  {'p99 <= 50':>10}  {ok('realtime_p99_50us')}",
                   f"{'  CPU share of one core':<46} {rt['cpu_share_pct']:>12.1f} %"]
-        a = r["realtime_controller_alone"]
-        lines += [f"{'controller alone (as holocart controller): missed':<46} {a['missed_deadlines']:>6} "
-                  f"({a['missed_pct']:.3f} %)",
-                  f"{'  lateness p50 / p99 / p99.9':<46} {a['late_us_p50']:>5.1f} / {a['late_us_p99']:.1f} / "
-                  f"{a['late_us_p999']:.1f} µs",
-                  f"{'  CPU share of one core':<46} {a['cpu_share_pct']:>12.1f} %"]
+        for key, title in (("realtime_controller_alone", "controller alone (as holocart controller)"),
+                           ("realtime_machine_floor", "machine floor (empty task, same clock)")):
+            a = r[key]
+            lines += [f"{title + ': missed':<46} {a['missed_deadlines']:>6} ({a['missed_pct']:.3f} %)",
+                      f"{'  lateness p50 / p99 / p99.9':<46} {a['late_us_p50']:>5.1f} / {a['late_us_p99']:.1f} / "
+                      f"{a['late_us_p999']:.1f} µs",
+                      f"{'  CPU share of one core':<46} {a['cpu_share_pct']:>12.1f} %"]
+        per = r["realtime_rounds"]
+        lines.append(f"missed % per round (robot / controller alone / floor): "
+                     + "; ".join(f"{x['realtime']:.3f} / {x['realtime_controller_alone']:.3f} / "
+                                 f"{x['realtime_machine_floor']:.3f}" for x in per))
+        pol = rt.get("policy") or {}
+        lines.append(f"host policy: {_describe(pol)}")
+        lines += [f"  warning: {w}" for w in pol.get("warnings", [])]
     return "\n".join(lines)
+
+
+def _describe(pol: dict) -> str:
+    from firmware.realtime import Applied
+
+    if not pol:
+        return "?"
+    return Applied(**{**pol, "cpus": tuple(pol["cpus"])}).describe()
 
 
 def run(args) -> int:

@@ -19,7 +19,7 @@ from pathlib import Path
 import can
 
 from firmware.config import ConfigError, load_robot
-from sim import metrics
+from sim import metrics, rt_args
 from sim.scenario import demo, load_scenario
 
 
@@ -35,6 +35,7 @@ def add_arguments(p) -> None:
     p.add_argument("--out", help="output folder (default runs/<timestamp>/)")
     p.add_argument("--log-name", default="bus.log", help="bus log file name; .log candump, .asc, .blf")
     p.add_argument("--no-plot", action="store_true", help="skip report.png")
+    rt_args.add_arguments(p)
 
 
 def _fmt3(v) -> str:
@@ -88,6 +89,7 @@ def build_summary(cfg, scenario, result, args_seed: int, mode: str) -> dict:
         "bus_load_mean": bits_mean,
         "bus_load_peak": result.bus_load_peak_pct,
         "overruns": result.overruns,
+        "realtime_policy": result.realtime_policy,
         "loop": {k: ctrl_stats.get(k) for k in ("ticks", "overruns", "skipped", "late_us_p50", "late_us_p99",
                                                  "late_us_p999", "late_us_max", "exec_us_mean", "exec_us_max")},
         "final_state": state_names.get(int(tel["state"][-1]), "?") if len(tel["t"]) else "?",
@@ -139,7 +141,8 @@ def run(args) -> int:
         raise ConfigError(f"--duration: must be > 0, got {args.duration}")
     out = Path(args.out) if args.out else Path("runs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     bench = Bench(cfg, scenario, realtime=args.realtime, bus_spec=args.bus, seed=args.seed,
-                  duration_s=args.duration)
+                  duration_s=args.duration, spin_s=rt_args.spin_s(args),
+                  rt=rt_args.options(args, collect=False))
     mode = "real time" if args.realtime else "lockstep"
     print(f"holocart run: {cfg.name}, scenario {scenario.name}, {bench.duration_s:g} s, {mode}"
           + (f" on {args.bus}" if args.bus else ""), flush=True)

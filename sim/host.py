@@ -2,7 +2,9 @@
 
 It plays a scenario's twist timeline as a twist stream at the protocol's command rate and sends
 the lifecycle commands (enable, e-stop, reset) the scenario asks for. It is a plain node: it
-talks only through its bus.
+talks only through its bus, and it empties its receive queue every tick (keeping the controller
+state it reports), as any node must: a bus delivers every frame to every open bus object, and
+a queue nobody reads grows for the whole run.
 """
 
 from __future__ import annotations
@@ -68,6 +70,29 @@ class ScenarioHost:
         self.index = 0
         self.started = False
         self.next_twist_s = 0.0
+        p = protocol()
+        self._state = p["ControllerState"]
+        self._state_index = self._state.signal_names.index("state")
+        self.state_names = p.choices("ControllerState", "state")
+        self.controller_state: str | None = None   # as the controller last reported it
+        self.rx_frames = 0
+
+    def acceptance_filters(self) -> list[dict]:
+        """The host reads only ControllerState: what its bus need deliver to it."""
+        return [{"can_id": self._state.frame_id, "can_mask": 0x7FF, "extended": False}]
+
+    def poll(self) -> None:
+        """Empty the receive queue; remember the controller state it reported last."""
+        recv = self.sender.bus.recv
+        state_id = self._state.frame_id
+        while True:
+            msg = recv(0.0)
+            if msg is None:
+                return
+            self.rx_frames += 1
+            if msg.arbitration_id == state_id and len(msg.data) == self._state.length:
+                value = self._state.decode_seq(bytes(msg.data))[self._state_index]
+                self.controller_state = self.state_names.get(int(value), str(value))
 
     def phase_at(self, now: float):
         """The (phase, start, end) running at `now` (the last one after the end)."""
@@ -76,6 +101,7 @@ class ScenarioHost:
         return self.phases[self.index]
 
     def tick(self, now: float) -> None:
+        self.poll()
         if not self.started:
             self.started = True
             if self.scenario.enable:

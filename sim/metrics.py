@@ -66,7 +66,8 @@ def phase_table(tel: dict, scenario: Scenario, start_pose, settle_s: float = 0.5
         else:
             achieved = np.stack([tel["true_vx"], tel["true_vy"], tel["true_wz"]], axis=1)
         settled = idx[t[idx] >= start + min(settle_s, 0.5 * phase.for_s)]
-        if settled.size == 0:
+        complete = settled.size > 0   # False: the run ended before the phase settled (--duration)
+        if not complete:
             settled = idx[-1:]
         if not phase.stream:
             cmd = np.zeros(3)
@@ -90,6 +91,7 @@ def phase_table(tel: dict, scenario: Scenario, start_pose, settle_s: float = 0.5
             "pose_error_m": float(pose_err),
             "odometry_error_m": float(odo_err[i1]),
             "saturation_events": int(tel["saturations"][i1] - tel["saturations"][max(i0 - 1, 0)]),
+            "settled": bool(complete),
         })
     return rows
 
@@ -138,9 +140,16 @@ def check(exp: Expectation, tel: dict, scenario: Scenario, event_times: list[flo
     elif kind == "max_twist_error":
         rows = [r for r in phase_table(tel, scenario, start_pose, exp.settle_s)
                 if exp.phase is None or r["phase"] == exp.phase]
-        worst = max(rows, key=lambda r: r["twist_error"])
-        passed = all(r["twist_error"] <= exp.max_twist_error for r in rows)
-        detail = f"worst phase {worst['phase']}: twist error {worst['twist_error']:.3f}"
+        cut = [r["phase"] for r in rows if not r["settled"]]   # the run ended before they settled
+        rows = [r for r in rows if r["settled"]]
+        if rows:
+            worst = max(rows, key=lambda r: r["twist_error"])
+            passed = all(r["twist_error"] <= exp.max_twist_error for r in rows)
+            detail = f"worst phase {worst['phase']}: twist error {worst['twist_error']:.3f}"
+        else:
+            passed, detail = False, "no phase ran long enough to settle"
+        if cut:
+            detail += f" (not judged, cut short by the end of the run: {', '.join(cut)})"
     else:  # max_odometry_error_m
         err = odometry_error(tel, start_pose)
         upto = err[: k + 1]

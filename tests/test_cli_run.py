@@ -151,3 +151,37 @@ def test_perf_measures_and_reports_every_figure_as_json(capsys):
     assert len(r["codec"]["per_message"]) >= 8          # one row per message kind of the DBC
     assert r["plant"]["median_us"] > 0 and r["bus"]["lockstep_new_payload_us"] > 0
     assert set(r["goals"]) == {"lockstep_50x", "codec_2us", "lockstep_bus_5us", "plant_30us"}
+
+
+def test_perf_real_time_runs_robot_controller_and_floor_in_rounds(capsys):
+    assert main(["perf", "--sim-seconds", "0.1", "--repeat", "1", "--rt-seconds", "0.3", "--rt-rounds", "2",
+                 "--rt-priority", "0", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert len(r["realtime_rounds"]) == 2
+    for key in ("realtime", "realtime_controller_alone", "realtime_machine_floor"):
+        f = r[key]
+        assert f["ticks"] > 0 and f["ticks"] + f["missed_deadlines"] >= 250   # the 1 ms slots of 0.3 s
+        assert 0 <= f["late_us_p50"] <= f["late_us_p99"] <= f["late_us_p999"]
+        assert f["missed_pct"] in {x[key] for x in r["realtime_rounds"]}       # one of the rounds: the median
+        assert f["policy"]["priority"] == 0 and f["policy"]["gc_frozen"]
+    assert {"realtime_missed_0.1pct", "realtime_p99_50us"} <= set(r["goals"])
+    assert main(["perf", "--sim-seconds", "0.1", "--repeat", "1", "--rt-seconds", "0.2", "--rt-rounds", "1",
+                 "--rt-priority", "0"]) == 0
+    table = capsys.readouterr().out
+    assert "machine floor (empty task, same clock)" in table and "missed % per round" in table
+    assert "host policy: normal scheduler" in table
+
+
+def test_a_phase_cut_short_by_duration_is_not_judged_for_tracking(tmp_path, capsys):
+    # the demo's strafe starts at 2.0 s: a 2.05 s run sees its first 50 ms, before it can settle
+    assert main(["run", MECANUM, "--duration", "2.05", "--out", str(tmp_path / "a"), "--no-plot"]) == 0
+    s = json.loads((tmp_path / "a" / "summary.json").read_text())
+    rows = {r["phase"]: r for r in s["phases"]}
+    assert rows["forward"]["settled"] and not rows["strafe_left"]["settled"]
+    check = next(c for c in s["expectations"]["checks"] if c["kind"] == "max_twist_error")
+    assert check["passed"] and "cut short by the end of the run: strafe_left" in check["detail"]
+    # nothing settled at all: the tracking expectation cannot pass by checking nothing
+    assert main(["run", MECANUM, "--duration", "0.1", "--out", str(tmp_path / "b"), "--no-plot"]) == 1
+    s = json.loads((tmp_path / "b" / "summary.json").read_text())
+    check = next(c for c in s["expectations"]["checks"] if c["kind"] == "max_twist_error")
+    assert not check["passed"] and "no phase ran long enough to settle" in check["detail"]

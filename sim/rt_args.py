@@ -1,0 +1,47 @@
+"""The real-time options every wall-clock command shares (run --realtime, controller, drivers, perf)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from firmware.config import ConfigError
+from firmware.realtime import RealtimeOptions, parse_cpus
+
+
+def add_arguments(p, *, priority_default: int = 0, lock_default: bool = False, poll_default: bool = False,
+                  cpu_help: str = "") -> None:
+    g = p.add_argument_group("real-time host options (Linux)")
+    g.add_argument("--spin-us", type=float, help="busy-wait this long before each deadline "
+                                                  "(default: the measured setting, 0 = plain sleep)")
+    g.add_argument("--poll", action=argparse.BooleanOptionalAction, default=poll_default,
+                   help="never sleep: busy-wait to every deadline (a whole core; best on a virtual "
+                        "machine, whose sleeping vCPU wakes late; --spin-us overrides it; "
+                        f"default {'on' if poll_default else 'off'})")
+    g.add_argument("--rt-priority", type=int, default=priority_default, metavar="N",
+                   help=f"run under SCHED_FIFO at priority N, 1..99 (needs root or `ulimit -r`; "
+                        f"0 = normal scheduler; default {priority_default})")
+    g.add_argument("--cpu", metavar="LIST", help="pin the process to these CPUs, e.g. 1 or 2-3" + cpu_help)
+    g.add_argument("--lock-memory", action=argparse.BooleanOptionalAction, default=lock_default,
+                   help="mlockall: never page the process out")
+
+
+def options(args, *, collect: bool = True) -> RealtimeOptions:
+    """RealtimeOptions from the parsed arguments; a bad value is a one-line ConfigError."""
+    if not 0 <= args.rt_priority <= 99:
+        raise ConfigError(f"--rt-priority: must be 0 (off) or 1..99, got {args.rt_priority}")
+    try:
+        cpus = parse_cpus(args.cpu) if args.cpu else ()
+    except ValueError as e:
+        raise ConfigError(f"--cpu: {e}") from None
+    return RealtimeOptions(priority=args.rt_priority, cpus=cpus, lock_memory=args.lock_memory,
+                           collect=collect, poll=spin_s(args) == math.inf)
+
+
+def spin_s(args) -> float | None:
+    """--spin-us in seconds, inf with --poll (None: the clock's default)."""
+    if args.spin_us is None:
+        return math.inf if args.poll else None
+    if not (args.spin_us >= 0 and math.isfinite(args.spin_us)):
+        raise ConfigError(f"--spin-us: must be >= 0, got {args.spin_us}")
+    return args.spin_us * 1e-6
