@@ -179,10 +179,12 @@ def policy(opts: RealtimeOptions):
                     applied.scheduler, applied.priority = "SCHED_FIFO", opts.priority
                     throttle = _rt_throttle()
                     if opts.poll and throttle:
+                        runtime, period = throttle
                         applied.warnings.append(
-                            f"SCHED_FIFO and polling: the kernel lets real-time tasks run {throttle[0]} us "
-                            f"of every {throttle[1]} us (sched_rt_runtime_us), so a loop that never sleeps "
-                            "stalls once a period; poll under the normal scheduler instead")
+                            f"SCHED_FIFO and polling: the kernel runs real-time tasks {runtime} us of every "
+                            f"{period} us (sched_rt_runtime_us), so a loop that never sleeps stalls "
+                            f"{(period - runtime) / 1000:g} ms of every {period / 1e6:g} s; poll under the "
+                            "normal scheduler instead")
         if opts.lock_memory:
             why = _mlockall()
             if why is None:
