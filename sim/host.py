@@ -76,21 +76,29 @@ class ScenarioHost:
         self.state_names = p.choices("ControllerState", "state")
         self.controller_state: str | None = None   # as the controller last reported it
         self.rx_frames = 0
+        self.rx_errors = 0
 
     def acceptance_filters(self) -> list[dict]:
         """The host reads only ControllerState: what its bus need deliver to it."""
         return [{"can_id": self._state.frame_id, "can_mask": 0x7FF, "extended": False}]
 
-    def poll(self) -> None:
-        """Empty the receive queue; remember the controller state it reported last."""
+    def poll(self, limit: int = 1024) -> None:
+        """Empty the receive queue (up to `limit` frames a tick, like a node's poll); remember the
+        controller state it reported last. A broken interface is counted, never raised."""
         recv = self.sender.bus.recv
-        state_id = self._state.frame_id
-        while True:
-            msg = recv(0.0)
+        state_id, length = self._state.frame_id, self._state.length
+        for _ in range(limit):
+            try:
+                msg = recv(0.0)
+            except (can.CanError, OSError) as exc:
+                self.rx_errors += 1
+                log.debug("host recv failed: %s", exc)
+                return
             if msg is None:
                 return
             self.rx_frames += 1
-            if msg.arbitration_id == state_id and len(msg.data) == self._state.length:
+            if (msg.arbitration_id == state_id and len(msg.data) == length and not msg.is_extended_id
+                    and not msg.is_remote_frame and not msg.is_error_frame):
                 value = self._state.decode_seq(bytes(msg.data))[self._state_index]
                 self.controller_state = self.state_names.get(int(value), str(value))
 

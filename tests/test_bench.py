@@ -63,3 +63,40 @@ def test_real_time_wakes_once_per_controller_period_and_starts_at_zero(cfg):
     steps = b.plant.time / cfg.plant.step_s
     assert steps == pytest.approx(round(steps), abs=1e-6)
     assert 0.399 <= b.plant.time <= 0.4 + cfg.plant.step_s + 1e-9
+
+
+def test_the_host_survives_a_broken_interface_and_bad_state_frames(cfg):
+    import can
+
+    from sim.host import ScenarioHost
+
+    class Flaky(can.BusABC):
+        def __init__(self, frames):
+            self.frames = list(frames)
+            self.sent = []
+            super().__init__(channel="flaky")
+
+        def _recv_internal(self, timeout):
+            if not self.frames:
+                return None, False
+            f = self.frames.pop(0)
+            if isinstance(f, Exception):
+                raise f
+            return f, False
+
+        def send(self, msg, timeout=None):
+            self.sent.append(msg)
+
+    state = lambda data, **kw: can.Message(arbitration_id=0x300, data=data, is_extended_id=False, **kw)  # noqa: E731
+    good = bytes([1, 0, 0, 0, 0, 0, 0, 0])      # state ACTIVE
+    bus = Flaky([state(good[:3]),                                          # wrong length
+                 can.Message(arbitration_id=0x300, data=good, is_extended_id=True),
+                 can.CanOperationError("interface down"),                  # ends this tick's poll
+                 state(good)])
+    host = ScenarioHost(SHORT, bus, cfg.bus.protocol.command_rate_hz)
+    host.tick(0.0)
+    assert host.rx_errors == 1 and host.rx_frames == 2 and host.controller_state is None
+    assert bus.sent                                                        # ENABLE went out anyway
+    host.tick(0.005)
+    assert host.controller_state == "ACTIVE" and host.rx_frames == 3
+    bus.shutdown()
