@@ -41,7 +41,7 @@ from cantools.database.conversion import IdentityConversion, LinearIntegerConver
 from bus.dbc import database
 
 #: every value FrameError.reason can take
-FRAME_ERROR_REASONS = ("unknown_id", "bad_dlc", "remote", "error_frame", "extended")
+FRAME_ERROR_REASONS = ("unknown_id", "bad_dlc", "remote", "error_frame", "extended", "fd")
 
 _new_message = can.Message.__new__
 
@@ -419,6 +419,8 @@ class Protocol:
             return "extended"
         if msg.is_remote_frame:
             return "remote"
+        if msg.is_fd:
+            return "fd"
         c = self._by_id.get(msg.arbitration_id)
         if c is None:
             return "unknown_id"
@@ -434,6 +436,8 @@ class Protocol:
             raise FrameError("extended", msg.arbitration_id)
         if msg.is_remote_frame:
             raise FrameError("remote", msg.arbitration_id)
+        if msg.is_fd:
+            raise FrameError("fd", msg.arbitration_id)
         c = self._by_id.get(msg.arbitration_id)
         if c is None:
             raise FrameError("unknown_id", msg.arbitration_id)

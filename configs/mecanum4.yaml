@@ -52,10 +52,14 @@ drivers:
   velocity_ki_nm_per_rad: 5.0
   speed_filter_hz: 150          # first-order filter on the differenced encoder speed
   watchdog_timeout_s: 0.1       # no setpoint for this long: ramp to zero and disable
-  stop_ramp_rad_s2: 200.0       # braking ramp after a watchdog timeout or an e-stop
-  estop_mode: ramp              # ramp: brake along the stop ramp, then torque off (stop category 1)
-                                # coast: torque off at once (category 0)
-  # max_speed_rad_s: omitted -> the motor's free speed; faster commands latch a range fault
+  stop_ramp_rad_s2: 200.0       # braking ramp of every controlled stop
+  stop_mode:                    # per fault class; ramp: brake along the stop ramp, then torque
+    estop: ramp                 #   off (stop category 1); coast: torque off at once (category 0)
+    command: ramp               # a setpoint out of range, another node sending this driver's ids
+    watchdog: ramp              # no setpoint for watchdog_timeout_s (then DISABLED, not FAULT)
+    loop: ramp                  # the driver's own loop stalled longer than its encoder can bridge
+    hardware: coast             # over-current, encoder loss: always coast (no control left)
+  # max_speed_rad_s: omitted -> controller.max_wheel_speed_rad_s; faster commands latch a range fault
   overcurrent_time_s: 1.0       # current held at the limit this long latches over-current
   encoder_loss_time_s: 0.2      # driven hard with no count change this long latches encoder loss
   feedback_rate_hz: 500

@@ -143,6 +143,21 @@ class ControllerConfig(_Model):
     state_rate_hz: PosFloat = 10.0
 
 
+class StopModes(_Model):
+    """How a driver stops its wheel, per fault class.
+
+    ramp: brake along `stop_ramp_rad_s2`, then take the torque off (a stop category 1);
+    coast: take the torque off at once (category 0, what ODrive does on every error).
+    A failed motor path (over-current, encoder loss) cannot brake under control: it always coasts.
+    """
+
+    estop: Literal["ramp", "coast"] = "ramp"
+    command: Literal["ramp", "coast"] = "ramp"     # a setpoint out of range, an id clash
+    watchdog: Literal["ramp", "coast"] = "ramp"    # no setpoint for watchdog_timeout_s
+    loop: Literal["ramp", "coast"] = "ramp"        # the driver's own loop stalled (tick gap)
+    hardware: Literal["coast"] = "coast"           # over-current, encoder loss
+
+
 class DriversConfig(_Model):
     """Motor drivers (one per wheel): velocity loop, watchdog, fault thresholds, transmit rates."""
 
@@ -152,8 +167,8 @@ class DriversConfig(_Model):
     speed_filter_hz: PosFloat = 150.0
     watchdog_timeout_s: PosFloat = 0.1
     stop_ramp_rad_s2: PosFloat = 200.0
-    estop_mode: Literal["ramp", "coast"] = "ramp"
-    max_speed_rad_s: PosFloat | None = None
+    stop_mode: StopModes = StopModes()
+    max_speed_rad_s: PosFloat | None = None   # None: the controller's max_wheel_speed_rad_s
     overcurrent_time_s: PosFloat = 1.0
     encoder_loss_time_s: PosFloat = 0.2
     feedback_rate_hz: PosFloat = 500.0

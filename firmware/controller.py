@@ -21,9 +21,17 @@ Lifecycle (values from the DBC VAL_ table of ControllerState.state)::
     INACTIVE  RESET                                     INACTIVE  DriverCommand(all, CLEAR_ERRORS)
     FAULT     ENABLE, twist                             FAULT     refused (counted in `refused_commands`)
     ACTIVE    RESET                                     ACTIVE    refused (counted)
-    any       EStop frame                               FAULT     fault bit e-stop, latched inside on_frame
+    any       EStop frame                               FAULT     fault bit e-stop, latched inside on_frame;
+                                                                  commands received before it in the
+                                                                  same poll are dropped (it wins)
+    any       a frame with one of our own transmit ids  FAULT     fault bit id clash (another node
+              (another node sends as the controller)              sends as us); DriverCommand(all,
+                                                                  QUICK_STOP): our setpoints can no
+                                                                  longer be told from theirs
     ACTIVE    a driver silent > feedback_timeout_s      FAULT     fault bit feedback timeout
-    ACTIVE    a driver reports error bits or FAULT      FAULT     fault bit driver error
+    ACTIVE    a driver reports error bits or FAULT      FAULT     fault bit driver error (after the
+              once seen ENABLED, or still feedback_timeout_s       activation: feedback sent before
+              after the activation                                 the drivers saw CLEAR/ENABLE is stale)
     ACTIVE    a driver reports DISABLED after it was     FAULT     fault bit driver disabled
               seen ENABLED, or not ENABLED within
               feedback_timeout_s of the activation
@@ -87,6 +95,7 @@ FAULT_KEYWORDS = {
     "driver_error": "driver error",
     "driver_disabled": "driver disabled",
     "bus_error": "bus error",
+    "id_clash": "id clash",
 }
 
 #: the acceleration limiter and the feed-forward never use a step longer than this many loop periods
@@ -185,12 +194,14 @@ class MotionController(Node):
         self._F_DRV = self.fault_masks["driver_error"]
         self._F_DIS = self.fault_masks["driver_disabled"]
         self._F_BUS = self.fault_masks["bus_error"]
+        self._F_CLASH = self.fault_masks["id_clash"]
         self._st_index = {s: st.signal_names.index(s) for s in
                           ("state", "saturated", "cmd_timeout", "fault", "drivers_ok", "last_seq",
-                           "overruns", "rejected")}
+                           "overruns", "id_clashes", "rejected")}
         self._st_vals = [0] * len(st.signal_names)
-        self._max_overruns = int(st.signal("overruns").maximum)
-        self._max_rejected = int(st.signal("rejected").maximum)
+        # the wire counters count since the last RESET (they wrap: HcWrap in the DBC)
+        self._rejected_base = 0
+        self._clash_base = 0
 
         cmd = proto["ControllerCommand"]
         self._cmd_i = cmd.signal_names.index("command")
@@ -204,6 +215,7 @@ class MotionController(Node):
         self.DRV_ENABLE = proto.value(dcmd.name, "command", "ENABLE")
         self.DRV_DISABLE = proto.value(dcmd.name, "command", "DISABLE")
         self.DRV_CLEAR = proto.value(dcmd.name, "command", "CLEAR_ERRORS")
+        self.DRV_QUICK_STOP = proto.value(dcmd.name, "command", "QUICK_STOP")
         self._all_nodes = broadcast_node(dcmd.comment)
 
         tw = proto["TwistCommand"]
@@ -357,6 +369,7 @@ class MotionController(Node):
         self.ticks = 0
         self.refused_commands = 0
         self.commands_dropped = 0
+        self.commands_overridden = 0          # dropped because an e-stop followed them in one poll
         self.estops = 0
         self.command_timeouts = 0
         self.fault_log: list[tuple[float, str]] = []
@@ -370,6 +383,8 @@ class MotionController(Node):
         self._otw_i = tuple(self._otw_c.signal_names.index(s) for s in ("vx", "vy", "wz", "slip"))
         self._otw_vals = [0.0] * len(self._otw_c.signal_names)
         self.periodic.append(Periodic(self._pose_c.name, 1.0 / cc.odometry_rate_hz, self._send_odom))
+        self.tx_ids = frozenset([c.frame_id for c, _v, _f in self._sp_rows]
+                                + [dcmd.frame_id, st.frame_id, self._pose_c.frame_id, self._otw_c.frame_id])
 
     # ============================================================================================
     # receive side ("interrupt"): decode, check, store
@@ -406,8 +421,22 @@ class MotionController(Node):
         self._pending.append(c)
 
     def _on_estop(self, _v: tuple, _t: float) -> None:
+        """Latch FAULT now; whatever arrived before the e-stop in this poll is void (it must not
+        clear the latch when the tick applies it, nor reach the drivers)."""
         self.estops += 1
+        if self._pending:
+            self.commands_overridden += len(self._pending)
+            self._pending.clear()
+        self._tw_new = False
         self._enter_fault(self._F_ESTOP, self._rx_now)
+
+    def on_id_clash(self, frame_id: int) -> None:
+        """Another node sends one of our frames: FAULT, and stop the drivers, whose setpoints can
+        no longer be told apart from the other sender's (they brake and ignore setpoints)."""
+        if not self._fault & self._F_CLASH:
+            log.warning("%s: id clash: another node sends 0x%03x", self.name, frame_id)
+            self._drv_tx.append(self.DRV_QUICK_STOP)
+        self._enter_fault(self._F_CLASH, self._rx_now)
 
     def _on_feedback(self, slot: int, v: tuple, _t: float = 0.0) -> None:
         i = self._fb_i
@@ -479,6 +508,8 @@ class MotionController(Node):
             if s == self.FAULT:
                 self._state = self.INACTIVE
                 self._fault = 0
+                self._rejected_base = self.rejected_total
+                self._clash_base = self.id_clashes
                 self._zero_outputs()
                 self._drv_tx.append(self.DRV_CLEAR)    # FAULT drivers -> DISABLED
                 self._drv_tx.append(self.DRV_DISABLE)  # drivers still ENABLED -> DISABLED
@@ -610,11 +641,14 @@ class MotionController(Node):
                 if now - t_act > to:
                     fault |= self._F_DIS
                 continue
-            if err:
-                fault |= self._F_DRV
             if st == self.DRV_ENABLED:
                 self._seen_enabled[i] = True
-            elif st == self.DRV_DISABLED and (self._seen_enabled[i] or now - t_act > to):
+            # until a driver confirms ENABLED, its error may predate our CLEAR_ERRORS / ENABLE
+            # (reset and enable sent together): judged once it is seen enabled, or after `to`
+            settled = self._seen_enabled[i] or now - t_act > to
+            if err and settled:
+                fault |= self._F_DRV
+            if st == self.DRV_DISABLED and settled:
                 fault |= self._F_DIS
         self._drivers_ok = ok_mask
         if fault:
@@ -730,8 +764,9 @@ class MotionController(Node):
         v[i["fault"]] = self._fault
         v[i["drivers_ok"]] = self._drivers_ok
         v[i["last_seq"]] = self.last_seq
-        v[i["overruns"]] = min(self.overruns, self._max_overruns)
-        v[i["rejected"]] = min(self.rejected_total, self._max_rejected)
+        v[i["overruns"]] = self.overruns                           # wrap modulo 256 (HcWrap)
+        v[i["id_clashes"]] = self.id_clashes - self._clash_base
+        v[i["rejected"]] = self.rejected_total - self._rejected_base
         self.send(self._st, v, now)
 
     def _send_odom(self, now: float) -> None:
@@ -861,7 +896,9 @@ class MotionController(Node):
     def counters(self) -> dict:
         out = super().counters()
         out.update(ticks=self.ticks, overruns=self.overruns, refused_commands=self.refused_commands,
-                   commands_dropped=self.commands_dropped, estops=self.estops,
+                   commands_dropped=self.commands_dropped,
+                   commands_overridden=self.commands_overridden, estops=self.estops,
+                   id_clashes=self.id_clashes,
                    command_timeouts=self.command_timeouts, twists=self.twists_received,
                    saturation_events=self.saturation_events, odom_updates=self.odom_updates,
                    odom_discontinuities=self.odom_discontinuities,

@@ -16,14 +16,26 @@ axis states IDLE / CLOSED_LOOP_CONTROL and the CiA 402 power states)::
        └──────────────── FAULT ◀── command out of range, e-stop ─┘  (from any state; latched)
 
 - FAULT is left only by CLEAR_ERRORS (→ DISABLED, every error bit cleared); ENABLE there is
-  refused (counted in `refused_commands`). In FAULT and DISABLED the commanded current is 0.
-- EStop latches FAULT at once (inside the receive handler). With `drivers.estop_mode: ramp`
-  (default, a category-1 stop) an ENABLED driver then brakes along `stop_ramp_rad_s2` and
-  takes the torque off at zero speed, still in FAULT; with `coast` (category 0) the current goes
-  to zero at once. Every other fault removes the current at once.
+  refused (counted in `refused_commands`). In DISABLED the commanded current is 0; in FAULT it
+  is 0 once the wheel has stopped (below).
+- How a fault stops the wheel depends on its class (`drivers.stop_mode`): `ramp` (a category-1
+  stop: an ENABLED driver brakes along `stop_ramp_rad_s2`, still in FAULT and ignoring setpoints,
+  and takes the torque off at zero speed) or `coast` (category 0: current 0 at once). Classes:
+  estop (the EStop frame, latched inside the receive handler), command (a setpoint out of range,
+  an id clash), loop (this driver's own loop stalled, below), hardware (over-current, encoder
+  loss: always coast, the motor path can no longer brake under control). Defaults: every class
+  but hardware ramps, so one bad or rogue frame brakes the robot instead of letting it roll.
+- QUICK_STOP (DriverCommand): an ENABLED driver brakes along the stop ramp ignoring setpoints
+  and then disables itself (as after a watchdog expiry, without the watchdog bit).
+- Id clash: a frame with one of this driver's own transmit ids (feedback, heartbeat) comes from
+  another node; counted, and latched as a command-class fault.
+- Loop overrun: a tick interval in which the encoder counter could have moved half its range at
+  GAP_SPEED_MARGIN × the top speed cannot be unwrapped safely: the count is re-synchronised on the
+  best guess (the speed estimate × the interval) and FAULT latches; the count is never integrated
+  silently modulo the counter.
 - The watchdog is fed by every frame addressed to this node: its packed setpoint group frame,
   its per-wheel setpoint frame, a DriverCommand for its node id or for all nodes. When it
-  expires in ENABLED (watchdog bit set at once) the velocity target ramps from the estimated
+  expires in ENABLED (watchdog bit set at once; `stop_mode.watchdog`) the velocity target ramps from the estimated
   speed to zero at `stop_ramp_rad_s2`: the setpoint's feed-forward is dropped and the
   ramp's own is applied (wheel + reflected rotor inertia × ramp, like ODrive's
   `inertia * input_vel_accel`). Once the target is zero and the estimate within two counts per
@@ -54,8 +66,11 @@ Faults (bits from the DBC comment of DriverFeedback.error, matched by keyword):
   is not). A stalled rotor draws the full commanded current with a frozen counter, so it trips
   over-current, not encoder loss; this is the electrical-vs-mechanical evidence idea of ODrive's
   spin-out detection, with the only electrical signal the port gives (the current sensor).
-- command out of range: |speed setpoint| > max_speed_rad_s (default: the motor's free speed)
-  plus half a wire LSB, or a non-finite speed or torque. The offending setpoint is discarded.
+- command out of range: |speed setpoint| > max_speed_rad_s (default: the controller's
+  `max_wheel_speed_rad_s`, the fastest a healthy controller ever commands) plus half a wire LSB,
+  or a non-finite speed or torque. The offending setpoint is discarded.
+- Setpoints are accepted only on the frames `bus.protocol.setpoints` configures (packed group
+  frame or per-wheel frame), never both.
 
 Feedback (DriverFeedback at feedback_rate_hz) and DriverHeartbeat (heartbeat_rate_hz) are sent in
 every state: position = low 24 bits of the wheel-convention count since boot (the codec wraps it),
@@ -81,7 +96,8 @@ from firmware.node import Node, Periodic
 log = logging.getLogger(__name__)
 
 __all__ = ["MotorDriver", "DriverTelemetry", "ERROR_KEYWORDS", "parse_error_bits", "OVERCURRENT_FRACTION",
-           "DRIVEN_HARD_FRACTION", "CURRENT_SHORTFALL_FRACTION", "STOP_HOLD_MAX_S", "STOP_SETTLE_S", "MAX_DT_PERIODS"]
+           "DRIVEN_HARD_FRACTION", "CURRENT_SHORTFALL_FRACTION", "STOP_HOLD_MAX_S", "STOP_SETTLE_S", "MAX_DT_PERIODS",
+           "GAP_SPEED_MARGIN"]
 
 #: |measured current| at or above this fraction of the limit counts as "at the limit"
 #: (a current sensor and a current loop never sit exactly on the number).
@@ -96,6 +112,9 @@ STOP_HOLD_MAX_S = 1.0
 #: momentum that spins a wheel up again once its torque is off (a diagonal on Mecanum turns only
 #: two of the four wheels), so every wheel holds zero until the robot is really at rest.
 STOP_SETTLE_S = 0.1
+#: a tick interval is a loop overrun when the wheel, at this multiple of the top speed (the larger
+#: of the motor's free speed and max_speed_rad_s), could move the encoder counter half its range
+GAP_SPEED_MARGIN = 1.5
 #: the integrator and the stop ramp never take a step longer than this many nominal periods
 #: (a real-time hiccup must not dump a large integral step into the motor); the speed estimate
 #: and the fault timers use the true interval.
@@ -108,6 +127,8 @@ ERROR_KEYWORDS = {
     "command_range": "out of range",
     "watchdog": "watchdog",
     "estop": "e-stop",
+    "id_clash": "id clash",
+    "loop_overrun": "loop overrun",
 }
 
 def parse_error_bits(comment: str | None) -> dict[str, int]:
@@ -185,10 +206,19 @@ class MotorDriver(Node):
         self._E_RANGE = bits["command_range"]
         self._E_WD = bits["watchdog"]
         self._E_ESTOP = bits["estop"]
+        self._E_CLASH = bits["id_clash"]
+        self._E_LOOP = bits["loop_overrun"]
         #: bits that latch FAULT (all but the watchdog)
-        self.latched_mask = self._E_OC | self._E_ENC | self._E_RANGE | self._E_ESTOP
+        self.latched_mask = (self._E_OC | self._E_ENC | self._E_RANGE | self._E_ESTOP | self._E_CLASH
+                             | self._E_LOOP)
+        #: latched bits whose stop mode is `ramp` (the rest coast); hardware bits always coast
+        modes = d.stop_mode
+        self._ramp_mask = ((self._E_ESTOP if modes.estop == "ramp" else 0)
+                           | (self._E_RANGE | self._E_CLASH if modes.command == "ramp" else 0)
+                           | (self._E_LOOP if modes.loop == "ramp" else 0))
+        self._wd_ramps = modes.watchdog == "ramp"
         fb_canon = ("position", "speed", "current", "state", "error")
-        hb_canon = ("state", "error", "counter")
+        hb_canon = ("state", "error", "counter", "rejected", "id_clashes")
         if sorted(fb.signal_names) != sorted(fb_canon) or sorted(hb.signal_names) != sorted(hb_canon):
             raise ValueError(f"unexpected signals: {fb.name} {fb.signal_names}, {hb.name} {hb.signal_names}")
         self._fb_order = itemgetter(*[fb_canon.index(n) for n in fb.signal_names])
@@ -202,10 +232,11 @@ class MotorDriver(Node):
         self.CMD_ENABLE = proto.value(cmd.name, "command", "ENABLE")
         self.CMD_DISABLE = proto.value(cmd.name, "command", "DISABLE")
         self.CMD_CLEAR_ERRORS = proto.value(cmd.name, "command", "CLEAR_ERRORS")
+        self.CMD_QUICK_STOP = proto.value(cmd.name, "command", "QUICK_STOP")
         self._all_nodes = broadcast_node(cmd.comment)
 
-        # setpoints: the packed group frame carrying speed_<slot> / torque_<slot>, and the
-        # per-wheel frame of this node id. Both are accepted (both are addressed to this node).
+        # setpoints: the packed group frame carrying speed_<slot> / torque_<slot>, or the
+        # per-wheel frame of this node id, whichever bus.protocol.setpoints configures
         packed = [c for c in proto.kind("WheelSetpoints") if f"speed_{slot}" in c.signal_names]
         per_wheel = f"WheelSetpoint_{self.node_id}"
         mode = cfg.bus.protocol.setpoints
@@ -215,14 +246,14 @@ class MotorDriver(Node):
             raise ValueError(f"node {self.node_id}: the DBC has no {per_wheel} frame")
         self.setpoint_frames: tuple[str, ...] = ()
         self.max_speed_rad_s = float(d.max_speed_rad_s if d.max_speed_rad_s is not None
-                                     else motor.free_speed_rad_s)
-        if packed:
+                                     else cfg.controller.max_wheel_speed_rad_s)
+        if mode == "packed":
             c = packed[0]
             si, ti = c.signal_names.index(f"speed_{slot}"), c.signal_names.index(f"torque_{slot}")
             lim = self.max_speed_rad_s + 0.5 * c.signal(f"speed_{slot}").scale
             self.handlers[c.frame_id] = partial(self._setpoint, si, ti, lim)
             self.setpoint_frames += (c.name,)
-        if per_wheel in proto:
+        else:
             c = proto[per_wheel]
             si, ti = c.signal_names.index("speed"), c.signal_names.index("torque")
             lim = self.max_speed_rad_s + 0.5 * c.signal("speed").scale
@@ -230,6 +261,7 @@ class MotorDriver(Node):
             self.setpoint_frames += (c.name,)
         self.handlers[cmd.frame_id] = self._on_command
         self.handlers[proto["EStop"].frame_id] = self._on_estop
+        self.tx_ids = frozenset((fb.frame_id, hb.frame_id))
 
         # --- physics of this wheel ----------------------------------------------------------------
         self._sign = -1 if self.inverted else 1
@@ -250,6 +282,9 @@ class MotorDriver(Node):
         self._max_dt = MAX_DT_PERIODS * self.period_s
         self._wd_timeout = float(d.watchdog_timeout_s)
         self._wd_ramp = float(d.stop_ramp_rad_s2)
+        #: a tick interval longer than this cannot be unwrapped safely (see GAP_SPEED_MARGIN)
+        top = GAP_SPEED_MARGIN * max(motor.free_speed_rad_s, self.max_speed_rad_s)
+        self.max_gap_s = (self._cmod >> 1) * self._rad_per_count / top
         #: torque feed-forward of the stop ramp: the wheel's own inertia times the ramp (ODrive's
         #: `inertia * input_vel_accel`); the chassis' share is left to the PI
         self._ramp_ff = motor.inertia_at_wheel_kgm2 * self._wd_ramp
@@ -286,15 +321,20 @@ class MotorDriver(Node):
         self._cmd_time = -math.inf
         self._target = 0.0              # what the loop follows (the ramp while stopping)
         self._wd_fed = -math.inf
-        self._stopping = False
-        self._quick_stop = False        # e-stop in ramp mode: braking along the stop ramp in FAULT
-        self._estop_ramp = d.estop_mode == "ramp"
+        #: a controlled stop in progress: the target follows the stop ramp, setpoints are ignored.
+        #: In ENABLED (watchdog, QUICK_STOP) the driver disables itself at standstill; in FAULT
+        #: (a ramp-mode fault) it takes the torque off and stays in FAULT.
+        self._braking = False
         self._stop_zero_since = -1.0
         self._still_since = -1.0
         self._oc_since = -1.0           # -1: condition not present
         self._enc_since = -1.0
         self.refused_commands = 0
         self.range_faults = 0
+        self.loop_overruns = 0
+        self.max_tick_gap_s = 0.0
+        self._rejected_base = 0         # the heartbeat's counters count since CLEAR_ERRORS
+        self._clash_base = 0
         #: (time, error name) of the last latched bits, newest last
         self.fault_log: deque[tuple[float, str]] = deque(maxlen=64)
 
@@ -347,22 +387,29 @@ class MotorDriver(Node):
             self._wd_fed = now
             self._error = 0
             self._oc_since = self._enc_since = -1.0
+            self._rejected_base = sum(self.rejected.values())
+            self._clash_base = self.id_clashes
             if self._state == self.FAULT:
                 self._state = self.DISABLED
-                self._quick_stop = False        # an e-stop ramp in progress ends: torque off
+                self._braking = False           # a fault's stop ramp in progress ends: torque off
                 self._integ = self._i_cmd = 0.0
                 self.port.set_current(0.0)
                 log.info("%s: errors cleared, DISABLED", self.name)
+        elif c == self.CMD_QUICK_STOP:
+            self._wd_fed = now
+            self._auto_armed = False            # setpoints must not re-enable it
+            if self._state == self.ENABLED and not self._braking:
+                self._start_braking()
+                log.info("%s: quick stop at t=%.6f", self.name, now)
         else:
             self.rejected["bad_command"] += 1
 
     def _on_estop(self, _values: tuple, _t: float) -> None:
-        ramp = self._estop_ramp and self._state == self.ENABLED
         self._latch(self._E_ESTOP, self._now)
-        if ramp:  # category 1 stop: brake along the stop ramp, then torque off (still FAULT)
-            self._quick_stop = True
-            self._target = self._speed
-            self._stop_zero_since = self._still_since = -1.0
+
+    def on_id_clash(self, frame_id: int) -> None:
+        """Another node sends this driver's own frames (e.g. a second driver with our node id)."""
+        self._latch(self._E_CLASH, self._now)
 
     def _ramp(self, dt: float) -> tuple[float, float]:
         """One step of the stop ramp: the target moves to zero at the ramp rate; (target, ff)."""
@@ -382,13 +429,20 @@ class MotorDriver(Node):
 
     # ============================================================================================
     # transitions
+    def _start_braking(self) -> None:
+        """Begin a controlled stop: the target ramps from the estimated speed to zero."""
+        self._braking = True
+        self._target = self._speed
+        self._cmd_speed = self._cmd_torque = 0.0
+        self._stop_zero_since = self._still_since = -1.0
+
     def _enable(self, now: float) -> bool:
         """DISABLED/ENABLED -> ENABLED (closed loop, bumpless from zero integral); False in FAULT."""
         if self._state == self.FAULT:
             return False
-        if self._state != self.ENABLED or self._stopping:
+        if self._state != self.ENABLED or self._braking:
             self._integ = 0.0
-            self._stopping = False
+            self._braking = False
             self._oc_since = self._enc_since = -1.0
             if now - self._cmd_time > self._wd_timeout:  # a stale setpoint is no setpoint
                 self._cmd_speed = self._cmd_torque = 0.0
@@ -401,7 +455,7 @@ class MotorDriver(Node):
 
     def _disable(self) -> None:
         self._state = self.DISABLED
-        self._stopping = False
+        self._braking = False
         self._integ = 0.0
         self._i_cmd = 0.0
         self._cmd_speed = self._cmd_torque = 0.0
@@ -409,21 +463,42 @@ class MotorDriver(Node):
         log.info("%s: DISABLED", self.name)
 
     def _latch(self, mask: int, now: float) -> None:
-        """Latch FAULT with `mask`; the current goes to zero at once."""
+        """Latch FAULT with `mask` and stop the wheel by the stop mode of its class: a driver that
+        is driving the wheel brakes along the stop ramp (ramp) or lets go at once (coast); any
+        hardware bit, or a driver that is not driving, means torque off at once."""
         new = mask & ~self._error
+        driving = self._state == self.ENABLED or self._braking
         self._error |= mask
         self._state = self.FAULT
-        self._stopping = False
-        self._quick_stop = False
-        self._integ = 0.0
-        self._i_cmd = 0.0
         self._cmd_speed = self._cmd_torque = 0.0
-        self.port.set_current(0.0)
+        if driving and new and not (new & ~self._ramp_mask):
+            if not self._braking:   # (a ramp already running keeps its course)
+                self._start_braking()
+        elif new or not self._braking:
+            self._braking = False
+            self._integ = 0.0
+            self._i_cmd = 0.0
+            self.port.set_current(0.0)
         if new:
             for name, m in self.error_bits.items():
                 if new & m:
                     self.fault_log.append((now, name))
                     log.warning("%s: FAULT %s at t=%.6f", self.name, name, now)
+
+    def _overrun(self, dc: int, dt: float, now: float) -> int:
+        """A tick gap the counter cannot bridge: re-synchronise the count on the best guess (the
+        speed estimate times the gap, among the counts the hardware counter allows) and latch
+        FAULT; the estimate restarts from the mean speed over the gap."""
+        guess = self._speed * dt / self._rad_per_count
+        dc += round((guess - dc) / self._cmod) * self._cmod
+        self._speed = dc * self._rad_per_count / dt
+        self.loop_overruns += 1
+        if dt > self.max_tick_gap_s:
+            self.max_tick_gap_s = dt
+        log.warning("%s: loop overrun: %.1f ms between ticks (at most %.1f ms can be unwrapped)",
+                    self.name, dt * 1e3, self.max_gap_s * 1e3)
+        self._latch(self._E_LOOP, now)
+        return dc
 
     # ============================================================================================
     # the control tick
@@ -444,6 +519,8 @@ class MotorDriver(Node):
         self._raw = raw
         if sign < 0:
             dc = -dc
+        if dt > self.max_gap_s:
+            dc = self._overrun(dc, dt, now)
         self._count += dc
         if dt > 0.0:
             if abs(dt - self._alpha_dt) > 1e-9:
@@ -457,7 +534,7 @@ class MotorDriver(Node):
         i_meas = port.measured_current() * sign
         self._i_meas = i_meas
         state = self._state
-        if state != self.FAULT and dt > 0.0:
+        if (state != self.FAULT or self._braking) and dt > 0.0:
             if abs(i_meas) >= self._oc_thresh:
                 if self._oc_since < 0.0:
                     self._oc_since = now
@@ -477,15 +554,18 @@ class MotorDriver(Node):
 
         # 3. watchdog and target; 4. velocity PI with feed-forward and anti-windup
         i_cmd = 0.0
-        if state == self.ENABLED or self._quick_stop:
-            if state == self.ENABLED and not self._stopping and now - self._wd_fed > self._wd_timeout:
-                self._stopping = True
-                self._error |= self._E_WD
-                self._target = self._speed
-                self._stop_zero_since = self._still_since = -1.0
-                log.warning("%s: watchdog expired at t=%.6f, stopping", self.name, now)
+        if state == self.ENABLED and not self._braking and now - self._wd_fed > self._wd_timeout:
+            self._error |= self._E_WD
+            log.warning("%s: watchdog expired at t=%.6f, %s", self.name, now,
+                        "stopping" if self._wd_ramps else "coasting")
+            if self._wd_ramps:
+                self._start_braking()
+            else:
+                self._disable()
+                state = self.DISABLED
+        if state == self.ENABLED or self._braking:
             run_loop = True
-            if self._stopping or self._quick_stop:
+            if self._braking:
                 t, ff = self._ramp(dt)
                 if t == 0.0:
                     if self._stop_zero_since < 0.0:
@@ -497,8 +577,8 @@ class MotorDriver(Node):
                     if ((self._still_since >= 0.0 and now - self._still_since >= STOP_SETTLE_S - 1e-9)
                             or now - self._stop_zero_since >= STOP_HOLD_MAX_S):
                         run_loop = False
-                        if self._quick_stop:   # e-stop ramp done: torque off, stay in FAULT
-                            self._quick_stop = False
+                        if state == self.FAULT:   # a fault's ramp done: torque off, stay in FAULT
+                            self._braking = False
                             self._integ = 0.0
                         else:
                             self._disable()
@@ -543,7 +623,9 @@ class MotorDriver(Node):
         self.send(self._fb, self._fb_order((self._count, self._speed, self._i_meas, self._state, self._error)), now)
 
     def _send_heartbeat(self, now: float) -> None:
-        self.send(self._hb, self._hb_order((self._state, self._error, self._hb_counter)), now)
+        self.send(self._hb, self._hb_order((self._state, self._error, self._hb_counter,
+                                            sum(self.rejected.values()) - self._rejected_base,
+                                            self.id_clashes - self._clash_base)), now)
         self._hb_counter = (self._hb_counter + 1) % self._hb_modulus
 
     # ============================================================================================
@@ -577,13 +659,13 @@ class MotorDriver(Node):
 
     @property
     def stopping(self) -> bool:
-        """True during the watchdog ramp-down."""
-        return self._stopping
+        """True during a controlled stop in ENABLED (watchdog expiry, QUICK_STOP)."""
+        return self._braking and self._state == self.ENABLED
 
     @property
     def quick_stopping(self) -> bool:
-        """True while braking after an e-stop (estop_mode: ramp): FAULT, but torque still on."""
-        return self._quick_stop
+        """True while braking after a ramp-mode fault (e-stop, range, ...): FAULT, torque still on."""
+        return self._braking and self._state == self.FAULT
 
     @property
     def setpoint_speed_rad_s(self) -> float:
@@ -633,6 +715,8 @@ class MotorDriver(Node):
         out = super().counters()
         out["refused_commands"] = self.refused_commands
         out["range_faults"] = self.range_faults
+        out["id_clashes"] = self.id_clashes
+        out["loop_overruns"] = self.loop_overruns
         return out
 
     def __repr__(self) -> str:

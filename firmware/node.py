@@ -57,6 +57,10 @@ class Node:
         self.tx_frames = 0
         self.tx_errors = 0
         self.tx_saturations = 0
+        #: ids this node transmits: a data frame carrying one of them comes from another node
+        #: (no bus delivers a node's own frames back to it), an id clash. Set by subclasses.
+        self.tx_ids: frozenset[int] = frozenset()
+        self.id_clashes = 0
 
     # --- receive side ("interrupt") ---------------------------------------------------------------
     def poll(self, now: float, limit: int = 256) -> int:
@@ -81,7 +85,11 @@ class Node:
         self.rx_frames += 1
         aid = msg.arbitration_id
         handler = self.handlers.get(aid)
-        if handler is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+        if handler is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
+            if aid in self.tx_ids and not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame):
+                self.id_clashes += 1   # another node sends with our id: report, as CAN devices do
+                self.on_id_clash(aid)
+                return
             reason = self.proto.classify(msg)  # same verdict as decode_message, without decoding
             if reason is not None:
                 self.rejected[reason] += 1
@@ -105,16 +113,25 @@ class Node:
             self.rejected["handler_error"] += 1
             log.exception("%s: handler for 0x%03x failed", self.name, msg.arbitration_id)
 
+    def on_id_clash(self, frame_id: int) -> None:
+        """Called from on_frame when another node sent a frame with one of our transmit ids."""
+
+    def rejected_since(self, base: int) -> int:
+        """Frames rejected since the counter stood at `base` (for the wrapping wire counters)."""
+        return sum(self.rejected.values()) - base
+
     def acceptance_filters(self) -> list[dict]:
-        """python-can `can_filters` passing exactly the ids this node has a handler for: what
-        its CAN controller's hardware acceptance filters would be programmed with.
+        """python-can `can_filters` passing exactly the ids this node has a handler for, and its
+        own transmit ids (to notice another node using them): what its CAN controller's hardware
+        acceptance filters would be programmed with.
 
         The node does not apply them itself (a node test may well want to see every frame);
         whoever wires the node to its bus does: `bus.set_filters(node.acceptance_filters())`.
         Filtered frames never reach `on_frame`, so they count neither in `rx_frames` nor in
         `rx_ignored` / `rejected`.
         """
-        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(self.handlers)]
+        ids = set(self.handlers) | set(self.tx_ids)
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(ids)]
 
     # --- transmit side ----------------------------------------------------------------------------
     def send(self, codec, values, now: float) -> bool:

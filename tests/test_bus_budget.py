@@ -34,13 +34,13 @@ def test_mecanum4_at_1khz_is_within_70_percent_worst_case():
     b = static_budget(cfg)
     assert b.worst_pct <= 70.0 and b.warning is None
     # the lead's plan, frame by frame: 2 packed setpoint frames at 1 kHz, 4 feedback at 500 Hz,
-    # 2 odometry at 100 Hz, state at 10 Hz, 4 heartbeats (3 bytes) at 10 Hz, twist at 50 Hz
+    # 2 odometry at 100 Hz, state at 10 Hz, 4 heartbeats (5 bytes) at 10 Hz, twist at 50 Hz
     _, w8 = stuffed_bounds(8)
-    _, w3 = stuffed_bounds(3)
-    expected_bits = (2 * 1000 + 4 * 500 + 2 * 100 + 10 + 50) * w8 + 4 * 10 * w3
+    _, w5 = stuffed_bounds(5)
+    expected_bits = (2 * 1000 + 4 * 500 + 2 * 100 + 10 + 50) * w8 + 4 * 10 * w5
     assert b.worst_bits_per_s == pytest.approx(expected_bits)
-    assert b.worst_pct == pytest.approx(100 * expected_bits / 1_000_000)  # 57.85 %
-    assert round(b.worst_pct, 2) == 57.85
+    assert b.worst_pct == pytest.approx(100 * expected_bits / 1_000_000)  # 57.93 %
+    assert round(b.worst_pct, 2) == 57.93
     assert b.best_pct == pytest.approx(100 * ((2 * 1000 + 4 * 500 + 210 + 50) * 111 + 40 * 71) / 1e6)
     rows = {r.name: r for r in b.rows}
     assert rows["WheelSetpoints"].messages == ("WheelSetpoints_0", "WheelSetpoints_1")
@@ -91,4 +91,4 @@ def test_format_budget_lists_every_row_and_total():
     text = format_budget(b)
     for r in b.rows:
         assert r.name in text
-    assert "57.85" in text and "total" in text and "1000000 bit/s" in text
+    assert "57.93" in text and "total" in text and "1000000 bit/s" in text

@@ -189,7 +189,11 @@ def test_saturation_flag_examples():
 
 def test_wrapping_signal_is_declared_in_the_dbc_and_wraps():
     wrapping = {(c.kind, sp.name) for c in PROTO for sp in c.signals if sp.wrap}
-    assert wrapping == {("DriverFeedback", "position")}
+    # the feedback position (a 24-bit encoder counter) and the rolling status counters
+    assert wrapping == {("DriverFeedback", "position"), ("DriverHeartbeat", "counter"),
+                        ("DriverHeartbeat", "rejected"), ("DriverHeartbeat", "id_clashes"),
+                        ("ControllerState", "overruns"), ("ControllerState", "id_clashes"),
+                        ("ControllerState", "rejected")}
     sig = DB.get_message_by_name("DriverFeedback_2").get_signal_by_name("position")
     assert sig.dbc.attributes["HcWrap"].value == 1
     c = PROTO.node("DriverFeedback", 2)

@@ -100,7 +100,7 @@ def test_a_scenario_whose_expectation_fails_exits_1(tmp_path, capsys):
 def test_the_estop_scenario_catches_drivers_that_only_cut_torque(tmp_path, capsys):
     # With estop_mode coast the wheels free-wheel after the e-stop: the robot rolls on.
     estop = str(ROOT / "configs" / "scenarios" / "estop.yaml")
-    assert main(["run", MECANUM, "--scenario", estop, "--set", "drivers.estop_mode=coast",
+    assert main(["run", MECANUM, "--scenario", estop, "--set", "drivers.stop_mode.estop=coast",
                  "--out", str(tmp_path), "--no-plot"]) == 1
     assert "[FAIL] every wheel stops" in capsys.readouterr().out
 

@@ -710,14 +710,23 @@ def test_out_of_range_and_malformed_frames_are_counted_and_ignored():
     assert r.drv.decoded("ControllerState")[-1]["rejected"] == 10
 
 
-def test_rejected_count_on_the_wire_saturates_instead_of_wrapping():
+def test_rejected_count_on_the_wire_wraps_and_reset_clears_it():
     r = Rig()
     junk = can.Message(arbitration_id=0x7FF, data=[1], is_extended_id=False)
     r.bus.inject(*([junk] * 300))
     r.run(0.15)
     assert r.ctl.rejected_total == 300
-    assert r.drv.decoded("ControllerState")[-1]["rejected"] == PROTO["ControllerState"].signal("rejected").maximum
+    assert r.drv.decoded("ControllerState")[-1]["rejected"] == 300 % 256   # a rolling counter
     assert r.ctl.tx_saturations == 0
+    r.bus.inject(*([junk] * 5))
+    r.estop()
+    r.run(0.01)
+    r.command("RESET")
+    r.run(0.01)
+    r.bus.inject(*([junk] * 2))
+    r.run(0.15)
+    assert r.state == "INACTIVE" and r.ctl.rejected_total == 307
+    assert r.drv.decoded("ControllerState")[-1]["rejected"] == 2            # since the RESET
 
 
 def test_overruns_are_counted_and_reported_in_controller_state():

@@ -24,10 +24,12 @@ PROTO = protocol()
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 CFG = load_robot(CONFIGS / "mecanum4.yaml")
 _b = RecordingBus(maxlen=1)
-OUR_IDS = sorted(MotionController(CFG, _b).handlers)
+_c = MotionController(CFG, _b)
+OUR_IDS = sorted(_c.handlers)
+TX_IDS = sorted(_c.tx_ids)   # from anyone else, an id clash: FAULT, so they are made rare too
 _b.shutdown()
 ESTOP = PROTO["EStop"].frame_id
-OTHER_IDS = sorted(c.frame_id for c in PROTO if c.frame_id not in OUR_IDS)
+OTHER_IDS = sorted(c.frame_id for c in PROTO if c.frame_id not in OUR_IDS and c.frame_id not in TX_IDS)
 FEEDBACK = sorted(i for i in OUR_IDS if PROTO.by_id(i).kind in ("DriverFeedback", "DriverHeartbeat"))
 COMMANDS = sorted(set(OUR_IDS) - set(FEEDBACK) - {ESTOP})
 
@@ -38,6 +40,8 @@ def random_frame(rng: random.Random) -> can.Message:
     r = rng.random()
     if r < 0.0003:
         fid = ESTOP
+    elif r < 0.0006:
+        fid = rng.choice(TX_IDS)
     elif r < 0.35:
         fid = rng.choice(COMMANDS)
     elif r < 0.353:
@@ -46,6 +50,8 @@ def random_frame(rng: random.Random) -> can.Message:
         fid = rng.choice(OTHER_IDS)
     else:
         fid = rng.randrange(0x800)
+        while fid in TX_IDS:
+            fid = rng.randrange(0x800)
     ext = rng.random() < 0.05
     if ext:
         fid = rng.randrange(1 << 29)
@@ -92,6 +98,10 @@ def run_fuzz(n_frames: int, seed: int, per_tick: int = 100, check_every: int = 1
     while injected < n_frames:
         batch = [random_frame(rng) for _ in range(min(per_tick, n_frames - injected))]
         for m in batch:
+            if (m.arbitration_id in ctl.tx_ids and not m.is_extended_id and not m.is_remote_frame
+                    and not m.is_error_frame):
+                expected["id_clash"] += 1   # our own id from elsewhere: a clash, not a reject
+                continue
             reason = PROTO.classify(m)
             if reason is not None:
                 expected[reason] += 1
@@ -108,6 +118,7 @@ def run_fuzz(n_frames: int, seed: int, per_tick: int = 100, check_every: int = 1
     check_invariants(ctl)
     bus.shutdown()
     rej = ctl.rejected
+    assert ctl.id_clashes == expected.pop("id_clash", 0)
     for reason, k in expected.items():
         assert rej[reason] == k, (reason, rej[reason], k)
     assert rej["handler_error"] == 0

@@ -150,12 +150,13 @@ def rig(make_rig) -> Rig:
 def test_error_bits_and_states_come_from_the_dbc():
     fb = P.node("DriverFeedback", 1)
     bits = parse_error_bits(fb.signal("error").comment)
-    assert bits == {"overcurrent": 1, "encoder_loss": 2, "command_range": 4, "watchdog": 8, "estop": 16}
+    assert bits == {"overcurrent": 1, "encoder_loss": 2, "command_range": 4, "watchdog": 8, "estop": 16,
+                    "id_clash": 32, "loop_overrun": 64}
     with RecordingBus() as bus:
         drv = MotorDriver(CFG, 0, bus, FirstOrderMotor())
         assert drv.error_bits == bits
         assert {drv.DISABLED: "DISABLED", drv.ENABLED: "ENABLED", drv.FAULT: "FAULT"} == P.choices(fb.name, "state")
-        assert drv.latched_mask == bits["overcurrent"] | bits["encoder_loss"] | bits["command_range"] | bits["estop"]
+        assert drv.latched_mask == sum(bits.values()) & ~bits["watchdog"]   # every bit but the watchdog
 
 
 def test_a_dbc_comment_without_a_bit_for_every_fault_is_a_construction_error():
@@ -282,8 +283,10 @@ def test_after_the_last_setpoint_the_wheel_is_at_zero_and_the_driver_disabled_wi
     assert fb["state"] == rig.drv.DISABLED and fb["error"] == rig.bit("watchdog")
 
 
-@pytest.mark.parametrize("feeder", ["packed", "per_wheel", "command"])
-def test_every_frame_addressed_to_the_node_feeds_the_watchdog(rig, feeder):
+@pytest.mark.parametrize("mode", ["packed", "per_wheel"])
+@pytest.mark.parametrize("feeder", ["setpoint", "command"])
+def test_every_frame_addressed_to_the_node_feeds_the_watchdog(make_rig, mode, feeder):
+    rig = make_rig(config(protocol_mode=mode))
     rig.enable(0.0)
     period = int(round(0.8 * D.watchdog_timeout_s / DT))
     for k in range(int(1.0 / DT)):
@@ -291,9 +294,21 @@ def test_every_frame_addressed_to_the_node_feeds_the_watchdog(rig, feeder):
             if feeder == "command":
                 rig.command("CLEAR_ERRORS", node=BROADCAST)
             else:
-                rig.setpoint(1.0, mode=feeder)
+                rig.setpoint(1.0)
         rig.step()
     assert rig.drv.enabled and rig.drv.error == 0
+
+
+@pytest.mark.parametrize("mode", ["packed", "per_wheel"])
+def test_only_the_configured_setpoint_frame_is_accepted(make_rig, mode):
+    rig = make_rig(config(protocol_mode=mode))
+    other = "per_wheel" if mode == "packed" else "packed"
+    rig.enable(0.0)
+    rig.run(0.5, each=lambda r: r.setpoint(5.0, mode=other))   # the other framing: not ours
+    rig.drv.poll(rig.t)
+    assert rig.drv.speed_rad_s == pytest.approx(0.0, abs=rig.drv.speed_resolution_rad_s)
+    assert rig.drv.error == rig.bit("watchdog") and not rig.drv.enabled   # it fed nothing either
+    assert rig.drv.rx_ignored == int(0.5 / DT) and not rig.drv.rejected
 
 
 def test_frames_for_other_nodes_do_not_feed_the_watchdog(rig):
@@ -356,7 +371,7 @@ def test_enable_during_the_watchdog_ramp_resumes_control(rig):
 
 # ========================================================================================== e-stop
 def test_estop_in_coast_mode_latches_fault_and_cuts_current_inside_the_receive_handler(make_rig):
-    rig = make_rig(config(estop_mode="coast"))
+    rig = make_rig(config(stop_mode=D.stop_mode.model_copy(update={"estop": "coast"})))
     rig.enable(10.0, settle_s=0.3)
     assert abs(rig.motor.commanded_a) > 0.0
     rig.estop()
@@ -427,7 +442,7 @@ def test_current_at_the_limit_for_less_than_the_over_current_time_does_not_trip(
     rig.run(D.overcurrent_time_s * 0.8, speed=10.0)
     rig.motor.stalled = False
     rig.run(1.0, speed=10.0)
-    rig.run(1.0, speed=-30.0)                            # a big reversal saturates briefly too
+    rig.run(1.0, speed=-24.0)                            # a big reversal saturates briefly too
     assert rig.drv.enabled and rig.drv.error == 0
 
 
@@ -471,21 +486,36 @@ def test_encoder_loss_needs_a_hard_drive_and_a_turning_rotor(rig, stalled, amps,
 
 
 @pytest.mark.parametrize("mode", ["packed", "per_wheel"])
-def test_a_speed_setpoint_beyond_the_free_speed_latches_command_out_of_range(make_rig, mode):
+def test_a_speed_setpoint_beyond_the_controllers_wheel_limit_latches_command_out_of_range(make_rig, mode):
     rig = make_rig(config(protocol_mode=mode))
-    free = CFG.wheel_motor(0).free_speed_rad_s
+    limit = CFG.controller.max_wheel_speed_rad_s      # (not the motor's free speed, which is higher)
+    assert limit < CFG.wheel_motor(0).free_speed_rad_s and rig.drv.max_speed_rad_s == limit
     rig.enable(0.0)
-    rig.run(0.05, speed=free - 0.01)                     # just inside: accepted
+    rig.run(0.2, speed=limit)                            # the controller's own limit: accepted
     assert rig.drv.enabled and rig.drv.error == 0
-    rig.setpoint(-(free + 0.1))
+    rig.setpoint(-(limit + 0.01))
     rig.drv.poll(rig.t)
     assert rig.drv.faulted and rig.drv.errors == ("command_range",)
-    assert rig.motor.commanded_a == 0.0
     assert rig.drv.range_faults == 1
+    # a command fault brakes the wheel along the stop ramp (default stop_mode.command: ramp)
+    assert rig.drv.quick_stopping and rig.drv.target_speed_rad_s == pytest.approx(rig.drv.speed_rad_s)
+    ramp_s = limit / D.stop_ramp_rad_s2
+    rig.run(ramp_s + STOP_SETTLE_S + 0.05, speed=limit)   # setpoints keep coming: ignored
+    assert rig.drv.faulted and not rig.drv.quick_stopping and rig.motor.commanded_a == 0.0
+    assert abs(rig.motor.speed_rad_s) < 0.1
+
+
+def test_a_range_fault_in_coast_mode_cuts_the_current_inside_the_receive_handler(make_rig):
+    rig = make_rig(config(stop_mode=D.stop_mode.model_copy(update={"command": "coast"})))
+    rig.enable(10.0, settle_s=0.3)
+    rig.setpoint(40.0)
+    rig.drv.poll(rig.t)
+    assert rig.drv.errors == ("command_range",) and rig.motor.commanded_a == 0.0
+    assert not rig.drv.quick_stopping
 
 
 def test_the_configured_max_speed_overrides_the_free_speed(make_rig):
-    rig = make_rig(config(max_speed_rad_s=10.0))
+    rig = make_rig(config(max_speed_rad_s=10.0))   # (below the controller's 25 rad/s)
     rig.enable(9.99, settle_s=0.05)
     assert rig.drv.error == 0
     rig.step(speed=10.05)
@@ -496,10 +526,12 @@ def test_the_configured_max_speed_overrides_the_free_speed(make_rig):
 def test_a_non_finite_setpoint_latches_command_out_of_range(rig, bad):
     rig.enable(1.0)
     values = {"speed": bad[0], "torque": bad[1]}
-    c = rig.sp_wheel
-    rig.drv.handlers[c.frame_id](tuple(values[n] for n in c.signal_names), rig.t)
+    c = rig.sp_packed
+    vals = tuple(values["speed" if n.startswith("speed") else "torque"] if n.endswith(f"_{rig.slot}") else 0.0
+                 for n in c.signal_names)
+    rig.drv.handlers[c.frame_id](vals, rig.t)
     assert rig.drv.faulted and rig.drv.errors == ("command_range",)
-    rig.run(0.05, speed=1.0)
+    rig.run(0.2, speed=1.0)
     assert rig.motor.commanded_a == 0.0 and math.isfinite(rig.drv.speed_rad_s)
 
 

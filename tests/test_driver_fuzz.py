@@ -35,8 +35,8 @@ def _check_invariants(drv, motor, limit: float, known_bits: int) -> None:
     assert drv.error & ~known_bits == 0
     if drv.error & drv.latched_mask:
         assert s == drv.FAULT
-    if drv.quick_stopping:  # braking after an e-stop: FAULT with only the e-stop bit latched
-        assert s == drv.FAULT and drv.errors == ("estop",)
+    if drv.quick_stopping:  # braking after a ramp-mode fault: FAULT, no hardware bit latched
+        assert s == drv.FAULT and not set(drv.errors) & {"overcurrent", "encoder_loss"}
     elif s != drv.ENABLED:
         assert motor.commanded_a == 0.0 and drv.current_command_a == 0.0
     assert abs(motor.commanded_a) <= limit * (1 + 1e-12)
@@ -54,11 +54,12 @@ def test_random_frames_into_a_running_driver_are_counted_and_never_break_it(auto
     limit = cfg.wheel_motor(0).current_limit_a
     known_bits = sum(drv.error_bits.values())
     cmd = P["DriverCommand"]
-    ours = [rig.sp_packed.frame_id, rig.sp_wheel.frame_id, cmd.frame_id, P["EStop"].frame_id]
+    ours = [rig.sp_packed.frame_id, rig.sp_wheel.frame_id, cmd.frame_id, P["EStop"].frame_id, *sorted(drv.tx_ids)]
     all_ids = [c.frame_id for c in P]
-    commands = [P.value(cmd.name, "command", n) for n in ("ENABLE", "DISABLE", "CLEAR_ERRORS")]
+    commands = [P.value(cmd.name, "command", n) for n in ("ENABLE", "DISABLE", "CLEAR_ERRORS", "QUICK_STOP")]
     expected = Counter()
     ignored = 0
+    clashes = 0
     visits = Counter()
     transitions = 0
     prev_state = drv.state
@@ -98,7 +99,10 @@ def test_random_frames_into_a_running_driver_are_counted_and_never_break_it(auto
                     n = c.length if (c is not None and rng.random() < 0.6) else rng.randrange(9)
                     msg = can.Message(arbitration_id=fid, is_extended_id=ext, data=rng.randbytes(n))
             reason = P.classify(msg)
-            if reason is not None:
+            if (msg.arbitration_id in drv.tx_ids and not msg.is_extended_id and not msg.is_remote_frame
+                    and not msg.is_error_frame):
+                clashes += 1          # the driver's own id from elsewhere: a clash, not a reject
+            elif reason is not None:
                 expected[reason] += 1
             else:
                 c = P.by_id(msg.arbitration_id)
@@ -122,6 +126,7 @@ def test_random_frames_into_a_running_driver_are_counted_and_never_break_it(auto
     assert drv.rx_frames == N_FRAMES
     assert dict(drv.rejected) == dict(expected)
     assert drv.rx_ignored == ignored
+    assert drv.id_clashes == clashes > 0
     assert "handler_error" not in drv.rejected
     assert set(visits) == {drv.DISABLED, drv.ENABLED, drv.FAULT}
     assert transitions > 100
@@ -177,6 +182,18 @@ class DriverLifecycle(RuleBasedStateMachine):
             if self.state == "FAULT":
                 self.state = "DISABLED"
 
+    @rule(node=st.sampled_from(["mine", "all", "other"]))
+    def quick_stop(self, node):
+        """QUICK_STOP, then long enough for the controlled stop to end (the wheel is at rest)."""
+        self.rig.command("QUICK_STOP", node=self._node(node))
+        self.rig.run(0.5)
+        if node != "other":
+            self.armed = False
+        if self.state == "ENABLED":   # (silence disables it anyway when not quick-stopped)
+            self.state = "DISABLED"
+            if node == "other":
+                self.errors.add("watchdog")
+
     @rule()
     def estop(self):
         self.rig.estop()
@@ -207,8 +224,8 @@ class DriverLifecycle(RuleBasedStateMachine):
             return
         assert self.drv.state_name == self.state
         assert set(self.drv.errors) == self.errors
-        if self.drv.quick_stopping:  # braking after an e-stop (estop_mode: ramp): torque may flow
-            assert self.state == "FAULT" and self.errors == {"estop"}
+        if self.drv.quick_stopping:  # braking after a ramp-mode fault (e-stop, range): torque may flow
+            assert self.state == "FAULT" and not self.errors & {"overcurrent", "encoder_loss"}
         elif self.state != "ENABLED":
             assert self.rig.motor.commanded_a == 0.0
 

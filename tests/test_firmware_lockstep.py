@@ -235,6 +235,6 @@ def test_acceptance_filters_let_each_node_see_only_its_frames_with_the_same_resu
     assert filtered.ctl.odom_pose == plain.ctl.odom_pose
     assert [d.position_counts for d in filtered.drivers] == [d.position_counts for d in plain.drivers]
     for d, p in zip(filtered.drivers, plain.drivers):
-        assert {f["can_id"] for f in d.acceptance_filters()} == set(d.handlers)
+        assert {f["can_id"] for f in d.acceptance_filters()} == set(d.handlers) | d.tx_ids
         assert d.rx_ignored == 0 < p.rx_ignored and not d.rejected
         assert d.rx_frames == p.rx_frames - p.rx_ignored  # exactly the frames addressed to it
