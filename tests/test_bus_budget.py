@@ -41,11 +41,11 @@ def test_mecanum4_at_1khz_is_within_70_percent_worst_case():
     assert b.worst_bits_per_s == pytest.approx(expected_bits)
     assert b.worst_pct == pytest.approx(100 * expected_bits / 1_000_000)  # 57.93 %
     assert round(b.worst_pct, 2) == 57.93
-    assert b.best_pct == pytest.approx(100 * ((2 * 1000 + 4 * 500 + 210 + 50) * 111 + 40 * 71) / 1e6)
+    assert b.best_pct == pytest.approx(100 * ((2 * 1000 + 4 * 500 + 210 + 50) * 111 + 40 * 87) / 1e6)
     rows = {r.name: r for r in b.rows}
     assert rows["WheelSetpoints"].messages == ("WheelSetpoints_0", "WheelSetpoints_1")
     assert rows["DriverFeedback"].frames_per_s == 2000 and rows["DriverFeedback"].rate_source == "drivers.feedback_rate_hz"
-    assert rows["DriverHeartbeat"].dlc == 3 and rows["DriverHeartbeat"].worst_bits == 85
+    assert rows["DriverHeartbeat"].dlc == 5 and rows["DriverHeartbeat"].worst_bits == 105
     assert "WheelSetpoint" not in rows  # per-wheel frames belong to the other protocol option
     assert set(b.events) == {"EStop", "ControllerCommand", "DriverCommand"}
     assert sum(r.worst_pct for r in b.rows) == pytest.approx(b.worst_pct)
