@@ -176,6 +176,15 @@ class Bench:
         self.controller = MotionController(cfg, self._node_bus("controller"))
         self.host = ScenarioHost(scenario, self._node_bus("host"), cfg.bus.protocol.command_rate_hz)
         self.tap = WireTap(self._open("tap"), cfg.bus.bitrate)
+        # a rogue node of its own (its own transceiver, no filters) for `inject` events
+        self.rogue = self._open("rogue") if any(e.do == "inject" for e in scenario.events) else None
+        self._rogue_drain = self.rogue is not None
+        if self.rogue is not None and type(self.rogue).__name__ == "LockstepBus":
+            # it listens to nothing (only a 29-bit id 0, which no one sends); filters on other
+            # interfaces act inside recv(), so there the events task empties its queue instead
+            self.rogue.set_filters([{"can_id": 0, "can_mask": 0x1FFFFFFF, "extended": True}])
+            self._rogue_drain = False
+        self._streams: list[list] = []    # [next_s, period_s, end_s, message] of periodic injects
         self.silent: set[int] = set()
         self._tel: dict[str, list] = {}
         self.event_times: list[float] = []
@@ -238,6 +247,18 @@ class Bench:
             self.host.sender.estop(now)
         elif d in ("reset", "enable", "disable"):
             self.host.sender.command(d.upper(), now)
+        elif d == "inject":
+            msg = can.Message(arbitration_id=ev.frame_id, data=ev.payload, is_extended_id=False)
+            self._inject(msg)
+            if ev.period_s is not None:
+                end = math.inf if until is None else until
+                self._streams.append([now + ev.period_s, ev.period_s, end, msg])
+
+    def _inject(self, msg: can.Message) -> None:
+        try:
+            self.rogue.send(msg)
+        except (can.CanError, OSError, ValueError) as exc:  # a full queue: as on a real bus
+            log.debug("inject 0x%03x failed: %s", msg.arbitration_id, exc)
 
     def _end_event(self, ev) -> None:
         d = ev.do
@@ -352,6 +373,16 @@ class Bench:
                 for item in [e for e in ends if e[0] <= due]:
                     ends.remove(item)
                     self._end_event(pending[item[1]][1])
+            if self._rogue_drain:
+                while self.rogue.recv(0.0) is not None:
+                    pass
+            if self._streams:
+                for s in list(self._streams):
+                    if s[2] <= due:
+                        self._streams.remove(s)
+                    elif s[0] <= due:
+                        self._inject(s[3])
+                        s[0] += s[1]
 
         sched.add("events", c_period, events)
         self._init_telemetry()

@@ -130,8 +130,11 @@ def check(exp: Expectation, tel: dict, scenario: Scenario, event_times: list[flo
         moving = np.any(speeds > exp.stop_tolerance_rad_s, axis=1)
         after = t >= limit
         late = np.nonzero(moving & after)[0]
-        stop_idx = np.nonzero((t >= t0) & ~moving)[0]
-        stopped_at = float(t[stop_idx[0]] - t0) * 1000.0 if stop_idx.size else float("inf")
+        # stopped for good: the first sample after the last one (from t0) with a wheel moving
+        moving_idx = np.nonzero((t >= t0) & moving)[0]
+        first = np.nonzero(t >= t0)[0]
+        stop_k = moving_idx[-1] + 1 if moving_idx.size else (first[0] if first.size else t.size)
+        stopped_at = float(t[stop_k] - t0) * 1000.0 if stop_k < t.size else float("inf")
         passed = late.size == 0 and after.any()
         detail = (f"every wheel below {exp.stop_tolerance_rad_s} rad/s {stopped_at:.0f} ms after event "
                   f"{exp.after} at {t0:.3f} s" if passed else

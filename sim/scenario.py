@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal, Union
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from firmware.config import _Model, read_yaml, validate
 
@@ -40,13 +40,34 @@ class Event(_Model):
     at_s: NonNeg
     do: Literal["drop", "delay", "duplicate", "corrupt", "bus_off", "driver_silent", "driver_reset",
                 "encoder_dead", "encoder_noise", "encoder_missed", "friction", "estop", "reset",
-                "enable", "disable"]
+                "enable", "disable", "inject"]
     for_s: PosFloat | None = None
     ids: list[Annotated[int, Field(ge=0, le=0x7FF)]] | None = None
     probability: Annotated[float, Field(ge=0, le=1)] = 1.0
     delay_s: NonNeg = 0.0
     wheel: WheelRef | None = None
     friction_mu: NonNeg | None = None
+    frame_id: Annotated[int, Field(ge=0, le=0x7FF)] | None = None   # inject: a rogue node's frame
+    data: str | None = None                                         # inject: payload as hex
+    period_s: PosFloat | None = None                                # inject: repeat until for_s ends
+
+    @field_validator("data")
+    @classmethod
+    def _hex(cls, v: str | None) -> str | None:
+        if v is None:
+            return v
+        try:
+            raw = bytes.fromhex(v.replace(" ", ""))
+        except ValueError:
+            raise ValueError(f"must be hex bytes like '0102ff', got {v!r}") from None
+        if len(raw) > 8:
+            raise ValueError(f"a classic CAN frame carries at most 8 bytes, got {len(raw)}")
+        return raw.hex()
+
+    @property
+    def payload(self) -> bytes:
+        """The inject event's data bytes."""
+        return bytes.fromhex(self.data or "")
 
     @model_validator(mode="after")
     def _needs(self) -> "Event":
@@ -57,6 +78,10 @@ class Event(_Model):
             raise ValueError("'friction' needs `friction_mu:`")
         if self.do == "delay" and self.delay_s <= 0:
             raise ValueError("'delay' needs `delay_s:` > 0")
+        if self.do == "inject" and (self.frame_id is None or self.data is None):
+            raise ValueError("'inject' needs `frame_id:` and `data:` (hex)")
+        if self.period_s is not None and self.do != "inject":
+            raise ValueError("`period_s:` is for 'inject' only")
         return self
 
 
