@@ -30,9 +30,12 @@ axis states IDLE / CLOSED_LOOP_CONTROL and the CiA 402 power states)::
 - Id clash: a frame with one of this driver's own transmit ids (feedback, heartbeat) comes from
   another node; counted, and latched as a command-class fault.
 - Loop overrun: a tick interval in which the encoder counter could have moved half its range at
-  GAP_SPEED_MARGIN × the top speed cannot be unwrapped safely: the count is re-synchronised on the
-  best guess (the speed estimate × the interval) and FAULT latches; the count is never integrated
-  silently modulo the counter.
+  GAP_SPEED_MARGIN × the top speed cannot be unwrapped by differencing alone: the count is
+  re-synchronised on the best guess (the speed estimate × the interval, among the counts the
+  hardware counter allows), never integrated silently modulo the counter. A driver that was
+  driving its wheel (ENABLED, or braking) latches FAULT (loop class): its loop was absent for that
+  long. A driver without torque only counts it (`loop_overruns`): an unpowered wheel cannot
+  change its speed enough during the gap to defeat the guess.
 - The watchdog is fed by every frame addressed to this node: its packed setpoint group frame,
   its per-wheel setpoint frame, a DriverCommand for its node id or for all nodes. When it
   expires in ENABLED (watchdog bit set at once; `stop_mode.watchdog`) the velocity target ramps from the estimated
@@ -487,8 +490,8 @@ class MotorDriver(Node):
 
     def _overrun(self, dc: int, dt: float, now: float) -> int:
         """A tick gap the counter cannot bridge: re-synchronise the count on the best guess (the
-        speed estimate times the gap, among the counts the hardware counter allows) and latch
-        FAULT; the estimate restarts from the mean speed over the gap."""
+        speed estimate times the gap, among the counts the hardware counter allows); latch FAULT
+        if the driver was driving. The estimate restarts from the mean speed over the gap."""
         guess = self._speed * dt / self._rad_per_count
         dc += round((guess - dc) / self._cmod) * self._cmod
         self._speed = dc * self._rad_per_count / dt
@@ -497,7 +500,8 @@ class MotorDriver(Node):
             self.max_tick_gap_s = dt
         log.warning("%s: loop overrun: %.1f ms between ticks (at most %.1f ms can be unwrapped)",
                     self.name, dt * 1e3, self.max_gap_s * 1e3)
-        self._latch(self._E_LOOP, now)
+        if self._state == self.ENABLED or self._braking:
+            self._latch(self._E_LOOP, now)
         return dc
 
     # ============================================================================================

@@ -59,6 +59,9 @@ OVERRIDES = {
     "plant.step_s": 0.005,
     "controller.feedback_timeout_s": 0.2,
     "drivers.watchdog_timeout_s": 0.3,
+    # a coarser encoder: a driver's 16-bit counter then bridges the 50-200 ms stalls a loaded UML
+    # makes (drivers.py loop overrun: at 4096 counts per motor turn only 54 ms can be unwrapped)
+    "motor.encoder_cpr": 512,
 }
 SETS = [f"{k}={v}" for k, v in OVERRIDES.items()]
 NODE_ARGS = [a for s in SETS for a in ("--set", s)] + ["--spin-us", "0"]

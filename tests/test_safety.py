@@ -360,6 +360,21 @@ def test_a_tick_gap_the_counter_cannot_bridge_faults_and_never_integrates_an_ali
     assert abs(rig.motor.speed_rad_s) < 0.1 and rig.motor.commanded_a == 0.0
 
 
+def test_a_driver_without_torque_resynchronises_after_a_long_gap_without_faulting(make_rig):
+    rig = make_rig()
+    c0 = rig.motor.true_count
+    rig.motor.spin(15.0)                          # pushed by hand, the driver DISABLED
+    rig.run(0.2)
+    assert rig.drv.speed_rad_s == pytest.approx(15.0, abs=0.5) and rig.drv.state_name == "DISABLED"
+    for _ in range(round(0.2 / DT)):
+        rig.motor.spin(15.0)
+        rig.motor.step(DT)
+        rig.k += 1
+    rig.step()
+    assert rig.drv.loop_overruns == 1 and rig.drv.error == 0 and rig.drv.state_name == "DISABLED"
+    assert abs(rig.drv.position_counts - (rig.motor.true_count - c0)) <= 2
+
+
 def test_a_gap_shorter_than_the_limit_is_only_a_late_tick(make_rig):
     rig = make_rig()
     rig.enable(15.0, settle_s=0.4)
