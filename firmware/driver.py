@@ -33,15 +33,27 @@ axis states IDLE / CLOSED_LOOP_CONTROL and the CiA 402 power states)::
 - `drivers.auto_enable`: a valid setpoint arriving while DISABLED closes the loop. An explicit
   DISABLE disarms this until the next ENABLE (so DISABLE always wins over a setpoint stream).
 
-Speed estimator: modular differencing of the counter each tick (the 16-bit hardware counter
-extended in software, as a timer in encoder mode is) and a first-order low-pass at
-`speed_filter_hz` (exact discretisation, α = 1 − exp(−2π·f·dt)). Chosen over a PLL because the
-config defines exactly this filter's corner frequency, because its error bound is simple and
-testable (at a constant speed every raw sample is within one count per tick, 2π/(N·dt), of the
-truth, and a first-order filter is a convex average, so the estimate is too), and because it has
-no second state to tune or to wind up when the counter dies. A PLL (ODrive's choice) would give
-a smoother estimate at low speed (below one count per tick this estimate is a train of
-one-count pulses, filtered); it would replace the three estimator lines of tick stage 1.
+Speed estimator: modular differencing of the counter (the 16-bit hardware counter extended in
+software, as a timer in encoder mode is), counts over the last `speed_window_ticks` ticks divided
+by their interval (an "M/T" counts-per-interval estimator), then a first-order low-pass at
+`speed_filter_hz` (exact discretisation, α = 1 − exp(−2π·f·dt)). Its error bound is simple and
+testable: at a constant speed every windowed sample is within one count per window,
+2π/(N·M·dt), of the truth, and a first-order filter is a convex average, so the estimate is too;
+under a constant acceleration the windowed sample is exactly the speed at the window's middle,
+(M·dt)/2 ago. The window divides the quantization ripple by M where a lower filter corner (or a
+PLL at the same bandwidth) would divide it far less for the same lag, and it has no second state
+to wind up when the counter dies.
+
+Velocity PI against a matched reference: the PI does not compare the lagging estimate with the
+target itself (during a ramp that difference is lag × acceleration, which Kp turns into torque on
+top of the feed-forward, enough to break traction) but with the same estimator applied to the
+motion the feed-forward produces. A new target is reached by the time the next setpoint is due:
+the reference speed moves to it linearly over the measured setpoint interval (one tick for the
+driver's own stop ramp; at once for a lone setpoint), as the setpoint's torque, sized by the
+controller for its period, takes the wheel there (setpoint interpolation, as in CiA 402's
+interpolated modes). The error is the estimator applied to the reference position minus the
+counted one: when the feed-forward carries a ramp, the PI sees only quantization and trims.
+While the loop is open the reference follows the wheel, so closing it is bumpless.
 
 Faults (bits from the DBC comment of DriverFeedback.error, matched by keyword):
 
@@ -100,6 +112,9 @@ STOP_SETTLE_S = 0.1
 #: (a real-time hiccup must not dump a large integral step into the motor); the speed estimate
 #: and the fault timers use the true interval.
 MAX_DT_PERIODS = 4.0
+
+#: the reference's ramp while the loop is open: none (the next target starts a new one)
+_NO_SEGMENT = (0.0, math.nan, 0.0, 1.0)
 
 #: internal error names -> the keyword that finds their bit in the DBC comment of the error signal
 ERROR_KEYWORDS = {
@@ -246,6 +261,7 @@ class MotorDriver(Node):
         self._kp = float(d.velocity_kp_nm_s_per_rad)
         self._ki = float(d.velocity_ki_nm_per_rad)
         self._filter_hz = float(d.speed_filter_hz)
+        self._window = int(d.speed_window_ticks)
         self.period_s = 1.0 / d.loop_rate_hz
         self._max_dt = MAX_DT_PERIODS * self.period_s
         self._wd_timeout = float(d.watchdog_timeout_s)
@@ -253,17 +269,19 @@ class MotorDriver(Node):
         #: torque feed-forward of the stop ramp: the wheel's own inertia times the ramp (ODrive's
         #: `inertia * input_vel_accel`); the chassis' share is left to the PI
         self._ramp_ff = motor.inertia_at_wheel_kgm2 * self._wd_ramp
-        #: the speed estimate lags the wheel by about the filter's time constant plus one period
-        #: (differencing over the last period, output applied over the next): with the feed-forward
-        #: the wheel leads the target by ramp × that lag, so the ramp ends that much early
-        self._ramp_lead = self._wd_ramp * (1.0 / (2.0 * math.pi * self._filter_hz) + self.period_s)
         self._oc_time = float(d.overcurrent_time_s)
         self._oc_thresh = OVERCURRENT_FRACTION * self.current_limit_a
         self._enc_time = float(d.encoder_loss_time_s)
         self._hard_a = DRIVEN_HARD_FRACTION * self.current_limit_a
         self._shortfall = 1.0 - CURRENT_SHORTFALL_FRACTION
-        #: one count per tick, as a speed: the resolution of the raw differenced speed
+        #: one count per tick, as a speed (the zero band of a stop is two of them)
         self.speed_resolution_rad_s = self._rad_per_count / self.period_s
+        #: the estimator's bound at a constant speed: one count per window
+        self.speed_error_bound_rad_s = self.speed_resolution_rad_s / self._window
+        #: its lag behind the wheel under a constant acceleration: half the window, plus the
+        #: filter's time constant (1 - α)/α periods
+        self.speed_lag_s = 0.5 * self._window * self.period_s + self.period_s * (
+            1.0 / (1.0 - math.exp(-2.0 * math.pi * self._filter_hz * self.period_s)) - 1.0)
         self._zero_band = max(2.0 * self.speed_resolution_rad_s, 0.05)
         self._auto_enable = bool(d.auto_enable)
         self._auto_armed = self._auto_enable
@@ -278,6 +296,15 @@ class MotorDriver(Node):
         self._speed = 0.0               # estimate, wheel convention
         self._alpha = 0.0
         self._alpha_dt = -1.0
+        #: (count, time, eps) of the last window + 1 ticks
+        self._hist: deque[tuple[int, float, float]] = deque(maxlen=self._window + 1)
+        self._eps = 0.0                 # reference position minus counted position, rad
+        self._err = 0.0                 # the estimator applied to it: the PI's speed error
+        self._closed = False            # the loop ran at the last tick
+        self._ref_v0 = self._ref_v1 = 0.0   # the reference speed at the last tick and at this one
+        self._seg = _NO_SEGMENT         # its ramp to the target: (from, to, start time, duration)
+        self._sp_seen = -math.inf       # arrival of the last setpoint seen by a tick ...
+        self._sp_dt = math.inf          # ... and the interval before it
         self._i_meas = 0.0              # wheel convention
         self._i_cmd = 0.0               # wheel convention
         self._integ = 0.0               # integrator, N·m at the wheel
@@ -368,15 +395,15 @@ class MotorDriver(Node):
         """One step of the stop ramp: the target moves to zero at the ramp rate; (target, ff)."""
         step = self._wd_ramp * dt
         t = self._target
-        end = step + self._ramp_lead
-        if t > end:
+        if t > step:
             t -= step
             ff = -self._ramp_ff
-        elif t < -end:
+        elif t < -step:
             t += step
             ff = self._ramp_ff
-        else:
-            t = ff = 0.0
+        else:  # the last, partial step, with its share of the feed-forward (then 0)
+            ff = -self._ramp_ff * t / step if step > 0.0 else 0.0
+            t = 0.0
         self._target = t
         return t, ff
 
@@ -436,7 +463,8 @@ class MotorDriver(Node):
         port = self.port
         sign = self._sign
 
-        # 1. encoder: extend the hardware counter by modular differencing; speed estimate
+        # 1. encoder: extend the hardware counter by modular differencing; speed estimate over
+        #    the window, and the same estimator on (reference - counted) position: the PI's error
         raw = port.encoder_count()
         dc = (raw - self._raw) & self._cmask
         if dc >= self._chalf:
@@ -445,13 +473,27 @@ class MotorDriver(Node):
         if sign < 0:
             dc = -dc
         self._count += dc
+        hist = self._hist
         if dt > 0.0:
             if abs(dt - self._alpha_dt) > 1e-9:
                 self._alpha = 1.0 - math.exp(-2.0 * math.pi * self._filter_hz * dt)
                 self._alpha_dt = dt
-            self._speed += self._alpha * (dc * self._rad_per_count / dt - self._speed)
+            a = self._alpha
+            rpc = self._rad_per_count
+            if self._closed:  # the reference minus the counted position (0 while the loop is open)
+                eps = self._eps + (self._ref_v0 + self._ref_v1) * 0.5 * dt - dc * rpc
+            else:
+                eps = 0.0
+            self._eps = eps
+            hist.append((self._count, now, eps))
+            c0, t0, e0 = hist[0]
+            span = now - t0
+            self._speed += a * ((self._count - c0) * rpc / span - self._speed)
+            self._err += a * ((eps - e0) / span - self._err)
             if dt > self._max_dt:
                 dt = self._max_dt
+        elif not hist:
+            hist.append((self._count, now, 0.0))
 
         # 2. current sensor and supervision (effects of the previous tick's command)
         i_meas = port.measured_current() * sign
@@ -477,6 +519,7 @@ class MotorDriver(Node):
 
         # 3. watchdog and target; 4. velocity PI with feed-forward and anti-windup
         i_cmd = 0.0
+        closed = False
         if state == self.ENABLED or self._quick_stop:
             if state == self.ENABLED and not self._stopping and now - self._wd_fed > self._wd_timeout:
                 self._stopping = True
@@ -508,7 +551,8 @@ class MotorDriver(Node):
                 ff = self._cmd_torque
                 self._target = t
             if run_loop:
-                err = t - self._speed
+                closed = True
+                err = self._err
                 integ = self._integ
                 tmax = self.torque_limit_nm
                 tq = ff + self._kp * err + integ
@@ -526,6 +570,29 @@ class MotorDriver(Node):
                 i_cmd = tq * self._a_per_nm
         else:
             self._target = 0.0
+        ct = self._cmd_time
+        if ct != self._sp_seen:
+            self._sp_dt = ct - self._sp_seen
+            self._sp_seen = ct
+        if closed:   # the matched reference: where the feed-forward takes the wheel by the next tick
+            a, b, t0, span = self._seg
+            if t != b:  # a new target: reached by the time the next setpoint is due (interpolated
+                span = self.period_s    # over the setpoint interval; one tick for a stop ramp)
+                sp_dt = self._sp_dt
+                if span < sp_dt <= self._wd_timeout and not (self._stopping or self._quick_stop):
+                    span = sp_dt
+                a, b, t0 = self._ref_v1, t, now
+                self._seg = (a, b, t0, span)
+            f = (now + self.period_s - t0) / span
+            self._ref_v0 = self._ref_v1
+            self._ref_v1 = b if f >= 1.0 else a + (b - a) * f
+        else:        # loop open: the reference follows the wheel (closing it again is bumpless)
+            if self._closed:
+                self._hist = deque([(c, t_, 0.0) for c, t_, _ in self._hist], maxlen=self._window + 1)
+            self._ref_v1 = self._speed
+            self._seg = _NO_SEGMENT
+            self._err = 0.0
+        self._closed = closed
 
         # 5. output
         self._i_cmd = i_cmd

@@ -11,6 +11,9 @@ copies in test modules.
   stage (back-EMF), a quadrature counter of `counter_bits` bits and fault switches
   (`stalled`: the rotor is blocked; `dead_encoder`: the counter stops while the motor turns).
   Everything is in the motor's own frame: it knows nothing of a wheel's `inverted` flag.
+- `ExactWheel`: a frictionless inertia behind an ideal current source, plus an optional prescribed
+  acceleration, integrated exactly over each step (constant acceleration within a step, as a
+  zero-order-held current gives): the truth for estimator tests has no integration error.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from typing import Iterable
 
 import can
 
-__all__ = ["RecordingBus", "FirstOrderMotor", "frames"]
+__all__ = ["RecordingBus", "FirstOrderMotor", "ExactWheel", "frames"]
 
 
 class RecordingBus(can.BusABC):
@@ -191,6 +194,52 @@ class FirstOrderMotor:
     def spin(self, speed_rad_s: float) -> None:
         """Set the speed directly (e.g. a frictionless wheel coasting at a known speed)."""
         self.speed_rad_s = float(speed_rad_s)
+
+
+class ExactWheel:
+    """A MotorPort fake: J·dω/dt = Kt·N·η·i + J·accel_rad_s2, integrated exactly per step.
+
+    `speed_rad_s` and `angle_rad` in the motor frame; the counter is
+    floor(angle · counts_per_rev / 2π) modulo 2**counter_bits; the current sensor reads the command.
+    `accel_rad_s2` is an acceleration imposed from outside (a scripted motion, whatever the current).
+    """
+
+    def __init__(self, *, counts_per_rev: int, inertia_kgm2: float, nm_per_a: float,
+                 counter_bits: int = 16, speed_rad_s: float = 0.0, accel_rad_s2: float = 0.0):
+        self.counts_per_rev = counts_per_rev
+        self.counter_bits = counter_bits
+        self.inertia_kgm2 = inertia_kgm2
+        self.nm_per_a = nm_per_a
+        self.speed_rad_s = float(speed_rad_s)
+        self.accel_rad_s2 = float(accel_rad_s2)
+        self.angle_rad = 0.0
+        self.commanded_a = 0.0
+
+    @classmethod
+    def from_motor(cls, motor, **over) -> "ExactWheel":
+        """Built from a firmware.config.MotorConfig (e.g. `cfg.wheel_motor(slot)`)."""
+        kw = dict(counts_per_rev=motor.counts_per_wheel_rev, inertia_kgm2=motor.inertia_at_wheel_kgm2,
+                  nm_per_a=motor.torque_constant_nm_per_a * motor.gear_ratio * motor.gear_efficiency)
+        kw.update(over)
+        return cls(**kw)
+
+    def set_current(self, amps: float) -> None:
+        self.commanded_a = float(amps)
+
+    def measured_current(self) -> float:
+        return self.commanded_a
+
+    def encoder_count(self) -> int:
+        return self.true_count % (1 << self.counter_bits)
+
+    @property
+    def true_count(self) -> int:
+        return math.floor(self.angle_rad * self.counts_per_rev / (2.0 * math.pi))
+
+    def step(self, dt: float) -> None:
+        acc = self.nm_per_a * self.commanded_a / self.inertia_kgm2 + self.accel_rad_s2
+        self.angle_rad += self.speed_rad_s * dt + 0.5 * acc * dt * dt
+        self.speed_rad_s += acc * dt
 
 
 def frames(codec, rows: Iterable[tuple], timestamp: float = 0.0) -> list[can.Message]:

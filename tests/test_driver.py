@@ -17,7 +17,7 @@ from bus.codec import protocol
 from firmware.config import load_robot
 from firmware.driver import (CURRENT_SHORTFALL_FRACTION, DRIVEN_HARD_FRACTION, OVERCURRENT_FRACTION, STOP_SETTLE_S,
                              MotorDriver, parse_error_bits)
-from fakes import FirstOrderMotor, RecordingBus
+from fakes import ExactWheel, FirstOrderMotor, RecordingBus
 
 P = protocol()
 ROOT = Path(__file__).resolve().parents[1]
@@ -262,11 +262,12 @@ def test_after_the_last_setpoint_the_wheel_is_at_zero_and_the_driver_disabled_wi
     assert rig.drv.enabled and rig.drv.error == 0
     assert rig.motor.speed_rad_s == pytest.approx(speed, abs=0.1)
     # ... then ramps down, holds zero until the wheel has been still for STOP_SETTLE_S, and
-    # disables itself: within timeout + ramp + settle time (+ 3 ticks of detection)
+    # disables itself: within timeout + ramp + settle time (+ the estimate's lag behind the
+    # wheel, which is when the driver can see it still, and 3 ticks of detection)
     trace = []
     rig.run(ramp_s + STOP_SETTLE_S + 0.030, each=lambda r: trace.append((r.t, r.drv.state, r.motor.speed_rad_s)))
     t_dis, w_dis = next((t, w) for t, s, w in trace if s == rig.drv.DISABLED)
-    assert t_dis - t_last <= D.watchdog_timeout_s + ramp_s + STOP_SETTLE_S + 3 * DT
+    assert t_dis - t_last <= D.watchdog_timeout_s + ramp_s + STOP_SETTLE_S + rig.drv.speed_lag_s + 3 * DT
     assert abs(w_dis) < 0.2                                   # the wheel is stopped when it lets go
     assert rig.drv.state == rig.drv.DISABLED                  # disabled, not faulted
     assert rig.drv.errors == ("watchdog",)
@@ -614,12 +615,27 @@ def test_position_in_feedback_stays_continuous_through_many_counter_wraps(make_r
     assert rig.drv.position_rad == pytest.approx(truth[rig.k] * 2 * math.pi / rig.drv.counts_per_rev)
 
 
+def window_bound(drv) -> float:
+    """One count per estimator window, as a speed: 2π / (N · M · dt), from the config."""
+    return 2 * math.pi / drv.counts_per_rev / (D.speed_window_ticks * DT)
+
+
+def estimator_lag() -> float:
+    """Lag of the estimate behind the wheel under a constant acceleration, from the config: the
+    window's middle (M·dt/2 ago) plus the first-order filter's (1 − α)/α periods."""
+    alpha = 1 - math.exp(-2 * math.pi * D.speed_filter_hz * DT)
+    return D.speed_window_ticks * DT / 2 + (1 - alpha) / alpha * DT
+
+
 @pytest.mark.parametrize("speed", [0.37, 3.3, 7.77, -12.345, 29.1])
-def test_speed_estimate_is_within_one_count_per_tick_of_the_true_speed(make_rig, speed):
+def test_speed_estimate_is_within_one_count_per_window_of_the_true_speed(make_rig, speed):
+    """The estimator's bound (it was one count per tick before the counts-per-window estimator,
+    which divides it by speed_window_ticks)."""
     rig = make_rig(viscous_nm_s_per_rad=0.0, coulomb_nm=0.0, supply_voltage_v=None)
     rig.motor.spin(speed)
-    q = 2 * math.pi / rig.drv.counts_per_rev / DT            # one count per tick, as a speed
-    assert q == pytest.approx(rig.drv.speed_resolution_rad_s)
+    q = window_bound(rig.drv)
+    assert q == pytest.approx(rig.drv.speed_error_bound_rad_s)
+    assert rig.drv.speed_resolution_rad_s == pytest.approx(2 * math.pi / rig.drv.counts_per_rev / DT)
     rig.run(0.05)                                             # filter transient: many time constants
     n0 = len(rig.feedback())
     errs = []
@@ -633,13 +649,66 @@ def test_speed_estimate_is_within_one_count_per_tick_of_the_true_speed(make_rig,
     assert len({round(f["speed"], 6) for f in rig.feedback()[n0:]}) > 1
 
 
+@pytest.mark.parametrize("speed,accel", [(0.0, 40.0), (12.0, -25.0), (-3.0, 150.0)])
+def test_under_a_constant_acceleration_the_estimate_lags_by_half_the_window_plus_the_filter(
+        make_rig, speed, accel):
+    """At a constant acceleration the windowed speed is exactly the wheel's speed at the window's
+    middle, then the filter adds its (1 − α)/α periods: the estimate is the speed of `lag` ago,
+    within the one-count-per-window bound (an exactly integrated wheel: no truth error)."""
+    wheel = ExactWheel.from_motor(CFG.wheel_motor(0), speed_rad_s=speed, accel_rad_s2=accel)
+    rig = make_rig(motor=wheel)
+    lag = estimator_lag()
+    assert lag == pytest.approx(rig.drv.speed_lag_s)
+    q = window_bound(rig.drv)
+    rig.run(0.05)                                             # window filled, filter transient gone
+    lagged, now = [], []
+    rig.run(0.3, each=lambda r: (lagged.append(r.drv.speed_rad_s - (r.motor.speed_rad_s - accel * lag)),
+                                 now.append(r.drv.speed_rad_s - r.motor.speed_rad_s)))
+    assert max(abs(e) for e in lagged) <= q + 1e-9
+    assert max(abs(e) for e in lagged) > 0.05 * q             # quantized, not the truth
+    # the lag is real: against the present speed the error is the lag times the acceleration
+    assert sum(now) / len(now) == pytest.approx(-accel * lag, abs=q)
+    assert rig.drv.state == rig.drv.DISABLED                  # the estimator runs in every state
+
+
+@pytest.mark.parametrize("every", [1, 2, 5])
+def test_a_ramp_with_its_feed_forward_leaves_the_pi_only_quantization_to_trim(make_rig, every):
+    """The root of the early traction loss: against the lagging estimate a ramp looks like a
+    constant speed error of lag × acceleration, and Kp adds that much torque to the feed-forward
+    (0.5 × 3.6 ms × 100 rad/s² = 0.18 N·m here, a third of the ramp's own torque). Against the
+    matched reference the PI's share stays at what quantization explains: Kp × one count per
+    window plus Ki × one count, whether setpoints come every tick or every few (interpolated over
+    their interval, as the controller's feed-forward is sized)."""
+    wheel = ExactWheel.from_motor(CFG.wheel_motor(0))
+    rig = make_rig(motor=wheel)
+    accel = 100.0
+    torque = wheel.inertia_kgm2 * accel                      # exactly the ramp's torque
+    rig.enable(0.0)
+    nm_per_a = wheel.nm_per_a
+    trims, lags = [], []
+    t0 = rig.t
+    for k in range(1, 200):
+        if k % every == 0:
+            rig.setpoint(accel * k * DT, torque)
+        rig.step()
+        trims.append(rig.drv.current_command_a * nm_per_a - rig.drv.setpoint_torque_nm)
+        lags.append(accel * (rig.t - t0) - rig.motor.speed_rad_s)
+    assert abs(rig.drv.setpoint_torque_nm - torque) <= 0.0005  # (the wire's torque LSB)
+    q = window_bound(rig.drv)
+    allowed = D.velocity_kp_nm_s_per_rad * q + D.velocity_ki_nm_per_rad * 2 * math.pi / rig.drv.counts_per_rev
+    allowed += 0.0005 * 2                                     # the feed-forward's rounding on the wire
+    assert max(abs(v) for v in trims[2 * D.speed_window_ticks:]) <= allowed
+    # ... and the wheel really ramps: it follows the setpoints one setpoint interval behind
+    assert max(abs(v - accel * every * DT) for v in lags[2 * D.speed_window_ticks:]) <= accel * DT + q
+
+
 # =================================================================================== velocity loop
 @pytest.mark.parametrize("start,target", [(0.0, 10.0), (0.0, -10.0), (10.0, -10.0), (0.0, 25.0)])
 def test_velocity_loop_tracks_a_step_setpoint(rig, start, target):
-    """Stated performance with the default gains (Kp 0.25, Ki 5 at the wheel, J 5.3e-3 kg m²):
-    within 2 % of the step (or 0.2 rad/s) after 0.20 s (measured: 0.157 s), mean error of the
-    last 0.2 s of a 1 s window below 0.02 rad/s, overshoot below 25 % (measured: 18-21 %, from
-    the PI zero at Ki/Kp = 20 rad/s)."""
+    """Stated performance with the default gains (Kp 0.5, Ki 5 at the wheel, J 5.3e-3 kg m², a
+    6-tick speed window): within 2 % of the step (or 0.2 rad/s) after 0.20 s (measured:
+    0.09-0.18 s), mean error of the last 0.2 s of a 1 s window below 0.02 rad/s, overshoot below
+    25 % (measured: 3-10 %, from the PI zero at Ki/Kp = 10 rad/s and the estimator's lag)."""
     rig.enable(start, settle_s=0.5 if start else 0.0)
     t0 = rig.t
     trace = []
