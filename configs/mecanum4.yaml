@@ -51,7 +51,7 @@ drivers:
   velocity_kp_nm_s_per_rad: 0.5 
   velocity_ki_nm_per_rad: 5.0
   speed_filter_hz: 150          # first-order filter on the windowed encoder speed
-  speed_window_ticks: 6         # speed = counts over the last 6 ticks / their interval
+  speed_window_s: 0.006         # speed = counts over the last 6 ms (whole ticks, at least 1) / that time
   watchdog_timeout_s: 0.1       # no setpoint for this long: ramp to zero and disable
   stop_ramp_rad_s2: 200.0       # braking ramp after a watchdog timeout or an e-stop
   estop_mode: ramp              # ramp: brake along the stop ramp, then torque off (stop category 1)

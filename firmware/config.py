@@ -150,7 +150,7 @@ class DriversConfig(_Model):
     velocity_kp_nm_s_per_rad: NonNegFloat = 0.5
     velocity_ki_nm_per_rad: NonNegFloat = 5.0
     speed_filter_hz: PosFloat = 150.0
-    speed_window_ticks: Annotated[int, Field(ge=1)] = 6
+    speed_window_s: PosFloat = 0.006
     watchdog_timeout_s: PosFloat = 0.1
     stop_ramp_rad_s2: PosFloat = 200.0
     estop_mode: Literal["ramp", "coast"] = "ramp"

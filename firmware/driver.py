@@ -34,8 +34,9 @@ axis states IDLE / CLOSED_LOOP_CONTROL and the CiA 402 power states)::
   DISABLE disarms this until the next ENABLE (so DISABLE always wins over a setpoint stream).
 
 Speed estimator: modular differencing of the counter (the 16-bit hardware counter extended in
-software, as a timer in encoder mode is), counts over the last `speed_window_ticks` ticks divided
-by their interval (an "M/T" counts-per-interval estimator), then a first-order low-pass at
+software, as a timer in encoder mode is), counts over the last M ticks divided by their interval
+(an "M/T" counts-per-interval estimator; M = `speed_window_s` in whole ticks, at least one, so the
+lag stays the same in seconds at any loop rate), then a first-order low-pass at
 `speed_filter_hz` (exact discretisation, α = 1 − exp(−2π·f·dt)). Its error bound is simple and
 testable: at a constant speed every windowed sample is within one count per window,
 2π/(N·M·dt), of the truth, and a first-order filter is a convex average, so the estimate is too;
@@ -261,7 +262,7 @@ class MotorDriver(Node):
         self._kp = float(d.velocity_kp_nm_s_per_rad)
         self._ki = float(d.velocity_ki_nm_per_rad)
         self._filter_hz = float(d.speed_filter_hz)
-        self._window = int(d.speed_window_ticks)
+        self._window = max(1, round(float(d.speed_window_s) * float(d.loop_rate_hz)))
         self.period_s = 1.0 / d.loop_rate_hz
         self._max_dt = MAX_DT_PERIODS * self.period_s
         self._wd_timeout = float(d.watchdog_timeout_s)
@@ -276,7 +277,8 @@ class MotorDriver(Node):
         self._shortfall = 1.0 - CURRENT_SHORTFALL_FRACTION
         #: one count per tick, as a speed (the zero band of a stop is two of them)
         self.speed_resolution_rad_s = self._rad_per_count / self.period_s
-        #: the estimator's bound at a constant speed: one count per window
+        #: the estimator's window in ticks, and its bound at a constant speed: one count per window
+        self.speed_window_ticks = self._window
         self.speed_error_bound_rad_s = self.speed_resolution_rad_s / self._window
         #: its lag behind the wheel under a constant acceleration: half the window, plus the
         #: filter's time constant (1 - α)/α periods

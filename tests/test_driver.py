@@ -615,25 +615,30 @@ def test_position_in_feedback_stays_continuous_through_many_counter_wraps(make_r
     assert rig.drv.position_rad == pytest.approx(truth[rig.k] * 2 * math.pi / rig.drv.counts_per_rev)
 
 
+#: the estimator's window in ticks, from the config: speed_window_s in whole ticks, at least one
+WINDOW = max(1, round(D.speed_window_s / DT))
+
+
 def window_bound(drv) -> float:
-    """One count per estimator window, as a speed: 2π / (N · M · dt), from the config."""
-    return 2 * math.pi / drv.counts_per_rev / (D.speed_window_ticks * DT)
+    """One count per estimator window, as a speed: 2π / (N · M · dt)."""
+    return 2 * math.pi / drv.counts_per_rev / (WINDOW * DT)
 
 
 def estimator_lag() -> float:
     """Lag of the estimate behind the wheel under a constant acceleration, from the config: the
     window's middle (M·dt/2 ago) plus the first-order filter's (1 − α)/α periods."""
     alpha = 1 - math.exp(-2 * math.pi * D.speed_filter_hz * DT)
-    return D.speed_window_ticks * DT / 2 + (1 - alpha) / alpha * DT
+    return WINDOW * DT / 2 + (1 - alpha) / alpha * DT
 
 
 @pytest.mark.parametrize("speed", [0.37, 3.3, 7.77, -12.345, 29.1])
 def test_speed_estimate_is_within_one_count_per_window_of_the_true_speed(make_rig, speed):
     """The estimator's bound (it was one count per tick before the counts-per-window estimator,
-    which divides it by speed_window_ticks)."""
+    which divides it by the window's length in ticks)."""
     rig = make_rig(viscous_nm_s_per_rad=0.0, coulomb_nm=0.0, supply_voltage_v=None)
     rig.motor.spin(speed)
     q = window_bound(rig.drv)
+    assert rig.drv.speed_window_ticks == WINDOW
     assert q == pytest.approx(rig.drv.speed_error_bound_rad_s)
     assert rig.drv.speed_resolution_rad_s == pytest.approx(2 * math.pi / rig.drv.counts_per_rev / DT)
     rig.run(0.05)                                             # filter transient: many time constants
@@ -647,6 +652,19 @@ def test_speed_estimate_is_within_one_count_per_window_of_the_true_speed(make_ri
     # ... and the quantization is really there (no magic knowledge of the true speed)
     assert max(abs(e) for e in errs) > 0.05 * q
     assert len({round(f["speed"], 6) for f in rig.feedback()[n0:]}) > 1
+
+
+@pytest.mark.parametrize("rate_hz,ticks", [(1000.0, 6), (500.0, 3), (250.0, 2), (100.0, 1), (40.0, 1)])
+def test_the_speed_window_is_speed_window_s_in_whole_ticks_at_any_loop_rate(make_rig, rate_hz, ticks):
+    """The window is a time (the loop's phase margin depends on the lag in seconds, with Kp in SI
+    units), rounded to whole ticks and never shorter than one: at 100 Hz the estimator is the
+    plain per-tick difference."""
+    rig = make_rig(config(loop_rate_hz=rate_hz, speed_window_s=0.006))
+    assert rig.drv.speed_window_ticks == ticks
+    dt = 1.0 / rate_hz
+    assert rig.drv.speed_error_bound_rad_s == pytest.approx(2 * math.pi / rig.drv.counts_per_rev / (ticks * dt))
+    alpha = 1 - math.exp(-2 * math.pi * D.speed_filter_hz * dt)
+    assert rig.drv.speed_lag_s == pytest.approx(ticks * dt / 2 + (1 - alpha) / alpha * dt)
 
 
 @pytest.mark.parametrize("speed,accel", [(0.0, 40.0), (12.0, -25.0), (-3.0, 150.0)])
@@ -697,9 +715,9 @@ def test_a_ramp_with_its_feed_forward_leaves_the_pi_only_quantization_to_trim(ma
     q = window_bound(rig.drv)
     allowed = D.velocity_kp_nm_s_per_rad * q + D.velocity_ki_nm_per_rad * 2 * math.pi / rig.drv.counts_per_rev
     allowed += 0.0005 * 2                                     # the feed-forward's rounding on the wire
-    assert max(abs(v) for v in trims[2 * D.speed_window_ticks:]) <= allowed
+    assert max(abs(v) for v in trims[2 * WINDOW:]) <= allowed
     # ... and the wheel really ramps: it follows the setpoints one setpoint interval behind
-    assert max(abs(v - accel * every * DT) for v in lags[2 * D.speed_window_ticks:]) <= accel * DT + q
+    assert max(abs(v - accel * every * DT) for v in lags[2 * WINDOW:]) <= accel * DT + q
 
 
 # =================================================================================== velocity loop

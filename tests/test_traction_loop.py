@@ -15,7 +15,7 @@ contact solve. A contact inside its Coulomb bound grips and leaves float roundin
 (≤ 1e-15 m/s here); one at its bound slides. The tolerance, 1e-9 m/s as in the plant's own
 traction test, is far below the encoder's quantization (one count per tick at the contact is
 2.9 mm/s on mecanum4, 3.3 mm/s on kiwi3): the loop's quantized speed estimate is what used to
-push contacts over their bound, and those slips (0.2-1 mm/s at 95 %) slide on the floor although
+push contacts over their bound, and those slips (0.2-1.1 mm/s at 95 %) slide on the floor although
 no encoder would see them, so a quantization-sized tolerance would hide exactly this fault.
 
 Braking stops short of rest on purpose: in the last milliseconds of a stop the controller's
@@ -96,6 +96,18 @@ def ramp_run(robot: str, direction: str, ratio: float, brake_to: float = BRAKE_T
     plant.advance = advance
     bench.run()
     return a_lim, accel, np.array(rows)
+
+
+@pytest.mark.parametrize("robot,direction,closed_form", [
+    ("mecanum4", "forward", math.cos(math.pi / 4)), ("mecanum4", "sideways", math.cos(math.pi / 4)),
+    ("kiwi3", "forward", 1 / math.sqrt(3)), ("kiwi3", "sideways", 0.5)])
+def test_the_traction_limit_is_the_roller_friction_model_s(robot, direction, closed_form):
+    """The Jacobian route gives the hand-derived limits: every mecanum wheel pushes along its 45°
+    roller, so μ g cos 45°; kiwi3's two driving wheels sit at ±60° to x (μ g / √3), and sideways
+    the rear wheel alone carries the whole push against two halves (μ g / 2)."""
+    cfg = with_plant(load_robot(ROOT / "configs" / f"{robot}.yaml"), friction_mu=MU)
+    # (rel 1e-5: kiwi3.yaml writes its wheel positions with six decimals)
+    assert traction_limit(cfg, DIRECTIONS[direction]) == pytest.approx(MU * GRAVITY * closed_form, rel=1e-5)
 
 
 @pytest.mark.parametrize("direction", sorted(DIRECTIONS))
