@@ -23,6 +23,7 @@ from bus.codec import protocol
 from sim.cli import main
 from test_controller import CFG as CTL_CFG
 from test_controller import Rig as CtlRig
+from test_controller import _open_buses
 from test_driver import CFG as DRV_CFG
 from test_driver import D, DT, STOP_SETTLE_S, Rig as DrvRig, config
 
@@ -32,6 +33,13 @@ SCENARIOS = ROOT / "configs" / "scenarios"
 MECANUM = str(ROOT / "configs" / "mecanum4.yaml")
 DCMD = {v: k for k, v in PROTO.choices("DriverCommand", "command").items()}
 DCMD_NAME = PROTO.choices("DriverCommand", "command")
+
+
+@pytest.fixture(autouse=True)
+def _shutdown_controller_rig_buses():
+    yield
+    while _open_buses:
+        _open_buses.pop().shutdown()
 
 
 def driver_commands(rig: CtlRig) -> list[str]:
@@ -91,8 +99,8 @@ class ControllerPollOrder(RuleBasedStateMachine):
         self.seen = 0
 
     def teardown(self):
-        if hasattr(self, "rig"):
-            self.rig.bus.shutdown()
+        while _open_buses:
+            _open_buses.pop().shutdown()
 
     @rule(batch=st.lists(st.sampled_from(_ITEMS), min_size=1, max_size=7))
     def one_poll(self, batch):
