@@ -12,3 +12,10 @@ wheels:
   - {name: rear_right,  position_m: [-0.22, -0.18],radius_m: 0.05, roller_angle_deg: -30, node_id: 4, inverted: true}
 controller:
   max_linear_speed_m_s: 0.8
+drivers:
+  # Sideways the 30 deg rollers need 11.5 rad/s of wheel per m/s (45 deg: 20), so each wheel's
+  # velocity loop carries ~3.5x the chassis inertia of mecanum4's: with mecanum4's kp 0.5 that
+  # sideways mode is underdamped (zeta ~0.6 with three wheels driving) and, after a fault, rings
+  # back into a second creep. kp 0.6 damps it (driver_silent: at rest 708 ms after the fault
+  # instead of 1057 ms); ki stays 5.
+  velocity_kp_nm_s_per_rad: 0.6

@@ -207,6 +207,23 @@ class Scheduler:
     def task(self, name: str) -> Task:
         return self._by_name[name]
 
+    def start_over(self, at_s: float = 0.0) -> None:
+        """Put every task back on its first grid point at or after `at_s` (default 0: the epoch of
+        a clock just restarted).
+
+        For a clock restarted after the tasks were registered (a real-time run's t = 0 is when its
+        loop starts, not when setup began): without this, tasks registered during setup keep the
+        first grid point after their registration time, and the slots of the setup time are
+        neither run nor skipped. Only before the first run."""
+        if self._running or any(t.ticks or t.skipped for t in self.tasks):
+            raise RuntimeError("Scheduler.start_over is for a schedule that has not run yet")
+        at = to_ns(at_s)
+        for task in self.tasks:
+            task.k = -(-(at - task.phase_ns) // task.period_ns) if at > task.phase_ns else 0
+            task.deadline_ns = task.phase_ns + task.k * task.period_ns
+        self._heap = [(t.deadline_ns, t.index, t) for t in self.tasks]
+        heapq.heapify(self._heap)
+
     def set_enabled(self, name: str, enabled: bool) -> None:
         """Pause or resume a task (its slots keep passing while paused; e.g. a driver going
         silent in a test). Paused slots are not ticks, overruns or skips."""

@@ -124,6 +124,7 @@ class RunResult:
     start_pose: tuple[float, float, float]
     overruns: int = 0
     realtime_policy: dict | None = None   # what the host granted a real-time run (firmware.realtime)
+    event_slots: list | None = None       # the wheel slot each event acted on (None: no wheel)
 
     @property
     def real_time_factor(self) -> float:
@@ -136,14 +137,18 @@ class Bench:
     def __init__(self, cfg: RobotConfig, scenario: Scenario, *, realtime: bool = False,
                  bus_spec: str | None = None, seed: int = 0, duration_s: float | None = None,
                  spin_s: float | None = None, sim_interface: str = "lockstep",
-                 rt: RealtimeOptions | None = None):
+                 rt: RealtimeOptions | None = None, clock=None):
         """sim_interface: the python-can interface of a lockstep (simulated-time) run: the
         lockstep bus (default; wire time and arbitration modelled), or "virtual" to measure
         python-can's own in-process bus (frames arrive at once, no wire model).
 
         rt: what to ask of the host in real time (scheduling, CPU, memory, GC; see
         firmware.realtime). Default: only the GC, frozen after setup and off for the run, since
-        the bench keeps every frame and sample it makes until the end of the run anyway."""
+        the bench keeps every frame and sample it makes until the end of the run anyway.
+
+        clock: the clock of a real-time run (default: a RealClock). A test gives a SimClock whose
+        tasks advance it to play a machine of known speed: the real-time schedule's logic (order,
+        every slot run or skipped) is then checked exactly, whatever this machine's speed."""
         self.cfg = cfg
         self.scenario = scenario
         for ev in scenario.events:  # fail before opening anything, not at the event's time
@@ -153,7 +158,9 @@ class Bench:
         self.rt = rt if rt is not None else RealtimeOptions(collect=False)
         self.seed = seed
         self.duration_s = duration_s if duration_s is not None else scenario.duration_s
-        if realtime:
+        if clock is not None:
+            self.clock = clock
+        elif realtime:
             self.clock = RealClock() if spin_s is None else RealClock(spin_s=spin_s)
         else:
             self.clock = SimClock()
@@ -259,7 +266,9 @@ class Bench:
         over with it (nothing has been sent yet, only its clock read)."""
         from bus.lockstep import LockstepBus, reset_channel
 
-        self.clock.restart()
+        restart = getattr(self.clock, "restart", None)
+        if restart is not None:   # (a SimClock given for a test starts at 0 anyway)
+            restart()
         for b in self._buses:
             if isinstance(b, LockstepBus):
                 reset_channel(b.channel_name)
@@ -273,10 +282,11 @@ class Bench:
             with host as granted:
                 for w in granted.warnings if granted else ():
                     log.warning("real time: %s", w)
+                sched = self._schedule(progress)
+                t0 = time.perf_counter()   # (before the restart: in real time wall >= the clock's time)
                 if self.realtime:  # the scenario's t = 0 is now, not when the bench was built
                     self._restart_clock()
-                sched = self._schedule(progress)
-                t0 = time.perf_counter()
+                    sched.start_over()   # every task from its first slot: setup is not run time
                 try:
                     sched.run_until(self.duration_s)
                 finally:
@@ -293,7 +303,9 @@ class Bench:
                          event_times=self.event_times, bus_bits=self.tap.bits_total,
                          bus_load_peak_pct=self.tap.peak_pct, scheduler_stats=stats, nodes=nodes,
                          start_pose=tuple(cfg.plant.initial_pose[:2]) + (math.radians(cfg.plant.initial_pose[2]),),
-                         overruns=overruns, realtime_policy=granted.as_dict() if granted else None)
+                         overruns=overruns, realtime_policy=granted.as_dict() if granted else None,
+                         event_slots=[None if e.wheel is None else self._wheel_slot(e.wheel)
+                                      for e in self.scenario.events])
 
     def _schedule(self, progress) -> Scheduler:
         """Every task of the run on one scheduler, in the order that makes an instant consistent."""

@@ -20,6 +20,7 @@ import sys
 from firmware.config import ConfigError, load_robot
 from firmware.realtime import policy
 from sim import rt_args
+from sim.progress import LoopWatch
 
 
 def _config_args(p) -> None:
@@ -81,15 +82,19 @@ def _accept_only_own_frames(bus, node) -> None:
 
 def _run_realtime(build, clock, args, report, name: str) -> int:
     """Under the host's real-time policy, build the scheduler (`build()`) and run it until
-    SIGINT/SIGTERM or --duration; print stats if asked. The clock restarts at 0 first: setup
-    (opening buses, freezing the GC) is not run time."""
+    SIGINT/SIGTERM or --duration; print stats if asked. The clock restarts at 0 once the tasks
+    are registered, and every task starts at its first slot: setup (opening buses, freezing the
+    GC, building the schedule) is not run time."""
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         raise ConfigError(f"--duration: must be > 0, got {args.duration}")
     with policy(rt_args.options(args)) as granted:
         for w in granted.warnings:
             print(f"holocart {name}: warning: {w}", file=sys.stderr, flush=True)
-        clock.restart()
         sched = build()
+        clock.restart()
+        sched.start_over()   # every task from its first slot at t = 0: setup is not run time
+        # say it live, once a second at most, when the loop cannot keep its rate
+        sched.add("watch", 1.0, LoopWatch(sched, _warner(name), name=f"the {name} loop"))
 
         def stop(signum, frame):
             sched.stop()
@@ -104,6 +109,13 @@ def _run_realtime(build, clock, args, report, name: str) -> int:
         print(json.dumps({"scheduler": sched.stats(), "realtime": granted.as_dict(), **report()},
                          indent=2, default=float))
     return 0
+
+
+def _warner(name: str):
+    """One warning line on stderr, as the CLI prints its others."""
+    def warn(line: str) -> None:
+        print(f"holocart {name}: warning: {line}", file=sys.stderr, flush=True)
+    return warn
 
 
 def _clock(args):

@@ -20,7 +20,8 @@ import can
 
 from firmware.config import ConfigError, load_robot
 from sim import metrics, rt_args
-from sim.scenario import demo, load_scenario
+from sim.progress import RunProgress
+from sim.scenario import demo, load_scenario, resolved_roles
 
 
 def add_arguments(p) -> None:
@@ -60,8 +61,11 @@ def summary_table(summary: dict) -> str:
                 f"real-time factor {s['real_time_factor']:.1f}×")
     rows.append(f"final controller state {s['final_state']}; rejected frames {s['rejected_frames']}")
     for e in s["expectations"]["checks"]:
-        rows.append(f"  [{'PASS' if e['passed'] else 'FAIL'}] {e['name']}: {e['detail']}")
-    rows.append("expectations: " + ("all passed" if s["expectations"]["passed"] else "FAILED"))
+        mark = "NOT JUDGED" if not e.get("judged", True) else "PASS" if e["passed"] else "FAIL"
+        rows.append(f"  [{mark}] {e['name']}: {e['detail']}")
+    ex = s["expectations"]
+    rows.append("expectations: " + ("all passed" if ex["passed"] else "FAILED")
+                + (f" ({ex['not_judged']} not judged: beyond this run)" if ex.get("not_judged") else ""))
     return "\n".join(rows)
 
 
@@ -71,8 +75,19 @@ def build_summary(cfg, scenario, result, args_seed: int, mode: str) -> dict:
     tel = result.telemetry
     phases = metrics.phase_table(tel, scenario, result.start_pose)
     state_names = protocol().choices("ControllerState", "state")
-    checks = [metrics.check(e, tel, scenario, result.event_times, result.start_pose, state_names)
-              for e in scenario.expect]
+    checks = []
+    for i, e in enumerate(scenario.expect):
+        why = scenario.not_judged(i, result.sim_s)
+        if why is None:
+            checks.append(dict(metrics.check(e, tel, scenario, result.event_times, result.start_pose, state_names,
+                                             result.event_slots),
+                               judged=True))
+        else:  # beyond a run cut short by --duration: said, not silently judged at the end
+            checks.append({"name": e.name or e.kind, "kind": e.kind, "passed": None, "judged": False,
+                           "detail": why})
+    judged = [c for c in checks if c["judged"]]
+    # every expectation beyond the run: nothing was checked, so the run cannot pass
+    passed = all(c["passed"] for c in judged) and (bool(judged) or not checks)
     ctrl_stats = result.scheduler_stats.get("tasks", {}).get("controller", {})
     bits_mean = 100.0 * result.bus_bits / (cfg.bus.bitrate * result.sim_s) if result.sim_s > 0 else 0.0
     rejected = sum(sum(n["rejected"].values()) for n in result.nodes.values())
@@ -96,7 +111,7 @@ def build_summary(cfg, scenario, result, args_seed: int, mode: str) -> dict:
         "rejected_frames": rejected,
         "nodes": result.nodes,
         "phases": phases,
-        "expectations": {"passed": all(c["passed"] for c in checks), "checks": checks},
+        "expectations": {"passed": passed, "checks": checks, "not_judged": len(checks) - len(judged)},
     }
 
 
@@ -119,24 +134,51 @@ def write_outputs(out: Path, cfg, scenario, result, summary: dict, log_name: str
     if plot and len(tel["t"]):
         from sim.report import draw
 
-        tx, ty, _ = metrics.truth_in_odom_frame(tel, result.start_pose)
-        tel = dict(tel, odometry_error_m=metrics.odometry_error(tel, result.start_pose))
-        draw(tel, summary["phases"], names, out / "report.png",
-             f"{cfg.name} — {scenario.name} ({summary['mode']})", (tx, ty))
+        draw(path=out / "report.png", **report_inputs(cfg, scenario, result, summary))
 
 
-def _progress(now: float, total: float) -> None:
-    frac = min(1.0, now / total) if total > 0 else 1.0
-    n = int(frac * 30)
-    sys.stderr.write(f"\r[{'#' * n}{'.' * (30 - n)}] {now:6.1f}/{total:.1f} s")
-    sys.stderr.flush()
+def report_inputs(cfg, scenario, result, summary: dict) -> dict:
+    """What sim.report draws for this run (keyword arguments of `figure` / `draw`)."""
+    from bus.codec import protocol
+    from sim.report import events_for_report
+
+    tel = result.telemetry
+    names = [w.name for w in cfg.wheels]
+    tx, ty, _ = metrics.truth_in_odom_frame(tel, result.start_pose)
+    events = [e for e in events_for_report(scenario, names, result.event_slots, [w.node_id for w in cfg.wheels])
+              if e["t"] <= result.sim_s]
+    return {"tel": dict(tel, odometry_error_m=metrics.odometry_error(tel, result.start_pose)),
+            "phases": summary["phases"], "wheel_names": names,
+            "title": f"{cfg.name} — {scenario.name} ({summary['mode']})", "odom_truth": (tx, ty),
+            "events": events, "state_names": protocol().choices("ControllerState", "state")}
+
+
+def _warn(line: str) -> None:
+    print(f"holocart run: warning: {line}", file=sys.stderr, flush=True)
+
+
+def _beyond_duration(scenario, end_s: float) -> str | None:
+    """One line naming what a shorter --duration leaves out, or None."""
+    evs = scenario.events_after(end_s)
+    exps = [i for i in range(len(scenario.expect)) if scenario.not_judged(i, end_s) is not None]
+    if not evs and not exps:
+        return None
+    parts = []
+    if evs:
+        parts.append("never plays " + ", ".join(f"events[{i}] ({scenario.events[i].do} at "
+                                                f"{scenario.events[i].at_s:g} s)" for i in evs))
+    if exps:
+        parts.append("does not judge " + ", ".join(f"expect[{i}] ({scenario.expect[i].name or scenario.expect[i].kind})"
+                                                   for i in exps))
+    return f"--duration {end_s:g} s ends before the scenario ({scenario.duration_s:g} s): " + "; ".join(parts)
 
 
 def run(args) -> int:
     from sim.bench import Bench
 
     cfg = load_robot(args.config, args.set)
-    scenario = load_scenario(args.scenario, cfg) if args.scenario else demo()
+    warnings: list[str] = []
+    scenario = load_scenario(args.scenario, cfg, warnings) if args.scenario else demo()
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         raise ConfigError(f"--duration: must be > 0, got {args.duration}")
     out = Path(args.out) if args.out else Path("runs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -146,9 +188,23 @@ def run(args) -> int:
     mode = "real time" if args.realtime else "lockstep"
     print(f"holocart run: {cfg.name}, scenario {scenario.name}, {bench.duration_s:g} s, {mode}"
           + (f" on {args.bus}" if args.bus else ""), flush=True)
-    result = bench.run(progress=_progress if args.realtime and sys.stderr.isatty() else None)
-    if args.realtime and sys.stderr.isatty():
-        sys.stderr.write("\n")
+    roles = resolved_roles(scenario, cfg)
+    if roles:
+        print(f"wheels by role on {cfg.name}: " + "; ".join(roles), flush=True)
+    for w in warnings:
+        _warn(w)
+    cut = _beyond_duration(scenario, bench.duration_s)
+    if cut:
+        _warn(cut)
+    progress = RunProgress.for_stream(sys.stderr, [(p.name, a, b) for p, a, b in scenario.phase_times()])
+    try:
+        result = bench.run(progress=progress)
+    except BaseException:
+        if progress is not None:
+            progress.close()
+        raise
+    if progress is not None:
+        progress.close(bench.duration_s, bench.duration_s)
     summary = build_summary(cfg, scenario, result, args.seed, mode)
     write_outputs(out, cfg, scenario, result, summary, args.log_name, not args.no_plot)
     print(summary_table(summary))

@@ -103,8 +103,10 @@ def _at_index(t: np.ndarray, at_s: float | None) -> int:
 
 
 def check(exp: Expectation, tel: dict, scenario: Scenario, event_times: list[float],
-          start_pose, state_names: dict[int, str]) -> dict:
-    """Evaluate one expectation: {'name', 'kind', 'passed', 'detail'}."""
+          start_pose, state_names: dict[int, str], event_slots: list[int | None] | None = None) -> dict:
+    """Evaluate one expectation: {'name', 'kind', 'passed', 'detail'}.
+
+    event_slots: the wheel slot each event acts on (None: no wheel), for `wheels: others`."""
     t = tel["t"]
     k = _at_index(t, exp.at_s)
     kind = exp.kind
@@ -127,15 +129,23 @@ def check(exp: Expectation, tel: dict, scenario: Scenario, event_times: list[flo
         t0 = event_times[exp.after]
         limit = t0 + exp.wheels_stopped_within_ms / 1000.0
         speeds = np.abs(tel["true_wheel_speeds"])  # (T, N)
+        which = "every wheel"
+        if exp.wheels == "others":
+            slot = event_slots[exp.after] if event_slots else None
+            if slot is None:
+                raise ValueError("wheels: others needs the slot of the wheel event `after` acts on")
+            speeds = np.delete(speeds, slot, axis=1)
+            which = f"every wheel but slot {slot}"
         moving = np.any(speeds > exp.stop_tolerance_rad_s, axis=1)
         after = t >= limit
         late = np.nonzero(moving & after)[0]
         stop_idx = np.nonzero((t >= t0) & ~moving)[0]
         stopped_at = float(t[stop_idx[0]] - t0) * 1000.0 if stop_idx.size else float("inf")
         passed = late.size == 0 and after.any()
-        detail = (f"every wheel below {exp.stop_tolerance_rad_s} rad/s {stopped_at:.0f} ms after event "
+        one = "a wheel" if exp.wheels == "all" else f"a wheel other than slot {slot}"
+        detail = (f"{which} below {exp.stop_tolerance_rad_s} rad/s {stopped_at:.0f} ms after event "
                   f"{exp.after} at {t0:.3f} s" if passed else
-                  f"a wheel still turns at {t[late[0]]:.3f} s, {1000 * (t[late[0]] - t0):.0f} ms after event "
+                  f"{one} still turns at {t[late[0]]:.3f} s, {1000 * (t[late[0]] - t0):.0f} ms after event "
                   f"{exp.after}" if late.size else "the run ended before the deadline")
     elif kind == "max_twist_error":
         rows = [r for r in phase_table(tel, scenario, start_pose, exp.settle_s)

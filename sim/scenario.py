@@ -1,20 +1,26 @@
 """Scenario files: a timeline of twist phases, faults at times, and expectations checked by the bench.
 
 A bench engineer writes one YAML per test case (configs/scenarios/*.yaml). Validation uses the same
-one-line `file:line: field: reason` errors as robot configs.
+one-line `file:line: field: reason` errors as robot configs, and refuses anything timed after the
+scenario's end. A wheel is named by slot, by name, or by a geometric role (`front_left`, ...) that
+resolves on any robot, so that every shipped scenario runs on every shipped robot.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated, Literal, Union
 
 from pydantic import Field, model_validator
 
-from firmware.config import _Model, read_yaml, validate
+from firmware.config import ConfigError, _GeometryError, _line_map, _Model, read_yaml, validate
 
 PosFloat = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
+
+#: times closer than this are the same instant (sums of phase lengths in floating point)
+TIME_EPS_S = 1e-9
 
 
 class Phase(_Model):
@@ -66,7 +72,9 @@ class Expectation(_Model):
     - pose: [x, y, heading_deg] of the ground truth within tolerance_m / tolerance_deg;
     - controller_state: INACTIVE | ACTIVE | FAULT (from the controller itself);
     - wheels_stopped_within_ms: after the event named by `after` (its index in `events`), every
-      wheel's true speed is below stop_tolerance_rad_s within this many ms, and stays there;
+      wheel's true speed is below stop_tolerance_rad_s within this many ms, and stays there
+      (`wheels: others`: every wheel but the one that event names, i.e. the wheels whose drivers
+      still hold them; a robot with three wheels cannot brake every direction with two);
     - max_twist_error: the phase named `phase` (or every phase) tracks its twist within this
       (m/s, rad/s combined norm) after its settle_s;
     - max_odometry_error_m: odometry vs ground truth at `at_s`.
@@ -80,6 +88,7 @@ class Expectation(_Model):
     controller_state: Literal["INACTIVE", "ACTIVE", "FAULT"] | None = None
     wheels_stopped_within_ms: PosFloat | None = None
     after: Annotated[int, Field(ge=0)] | None = None
+    wheels: Literal["all", "others"] = "all"
     stop_tolerance_rad_s: PosFloat = 0.05
     max_twist_error: PosFloat | None = None
     phase: str | None = None
@@ -124,11 +133,61 @@ class Scenario(_Model):
                 raise ValueError(f"expect[{i}].phase: no phase named '{e.phase}' (phases: {', '.join(names)})")
             if e.after is not None and e.after >= len(self.events):
                 raise ValueError(f"expect[{i}].after: no event {e.after} (there are {len(self.events)})")
+            if e.wheels == "others" and (e.after is None or self.events[e.after].wheel is None):
+                raise _GeometryError(("expect", i, "wheels"), "'others' means every wheel but the one event "
+                                     "`after` names: that event needs `wheel:`")
+        return self
+
+    @model_validator(mode="after")
+    def _times(self) -> "Scenario":
+        """Nothing may lie after the end: an event there would never happen, an expectation
+        there would silently be checked at the end instead."""
+        end = self.duration_s
+        for i, e in enumerate(self.events):
+            if e.at_s >= end - TIME_EPS_S:
+                raise _GeometryError(("events", i, "at_s"), f"{e.at_s:g} s is not before the end of the "
+                                     f"scenario ({end:g} s, the sum of the phases' for_s): it would never act")
+        for i, x in enumerate(self.expect):
+            if x.at_s is not None and x.at_s > end + TIME_EPS_S:
+                raise _GeometryError(("expect", i, "at_s"), f"{x.at_s:g} s is after the end of the scenario "
+                                     f"({end:g} s, the sum of the phases' for_s)")
+            if x.wheels_stopped_within_ms is not None and x.after is not None and x.after < len(self.events):
+                deadline = self.events[x.after].at_s + x.wheels_stopped_within_ms / 1000.0
+                if deadline > end + TIME_EPS_S:
+                    raise _GeometryError(("expect", i, "wheels_stopped_within_ms"),
+                                         f"the deadline {deadline:g} s (event {x.after} at "
+                                         f"{self.events[x.after].at_s:g} s + {x.wheels_stopped_within_ms:g} ms) "
+                                         f"is after the end of the scenario ({end:g} s)")
         return self
 
     @property
     def duration_s(self) -> float:
         return sum(p.for_s for p in self.phases)
+
+    def events_after(self, end_s: float) -> list[int]:
+        """Indices of the events a run ending at `end_s` (a shorter --duration) never plays."""
+        return [i for i, e in enumerate(self.events) if e.at_s >= end_s - TIME_EPS_S]
+
+    def not_judged(self, i: int, end_s: float) -> str | None:
+        """Why expectation `i` cannot be judged by a run ending at `end_s`, or None if it can.
+
+        Beyond such a run: a time after its end; a wheels_stopped check whose event or deadline
+        is after its end; a point check "at the end" (pose, controller_state) when the run stops
+        before the scenario's end (the end it describes never came). Whole-run checks
+        (max_twist_error, max_odometry_error_m) without `at_s` judge what ran."""
+        x = self.expect[i]
+        if x.at_s is not None and x.at_s > end_s + TIME_EPS_S:
+            return f"at {x.at_s:g} s, after the end of this run ({end_s:g} s)"
+        if x.at_s is None and x.kind in ("pose", "controller_state") and end_s < self.duration_s - TIME_EPS_S:
+            return f"checks the scenario's end ({self.duration_s:g} s); this run ends at {end_s:g} s"
+        if x.kind == "wheels_stopped_within_ms":
+            ev = self.events[x.after]
+            if ev.at_s >= end_s - TIME_EPS_S:
+                return f"event {x.after} ({ev.do} at {ev.at_s:g} s) is after the end of this run ({end_s:g} s)"
+            deadline = ev.at_s + x.wheels_stopped_within_ms / 1000.0
+            if deadline > end_s + TIME_EPS_S:
+                return f"its deadline {deadline:g} s is after the end of this run ({end_s:g} s)"
+        return None
 
     def phase_times(self) -> list[tuple[Phase, float, float]]:
         """(phase, start, end) in seconds."""
@@ -139,37 +198,115 @@ class Scenario(_Model):
         return out
 
 
-def load_scenario(path: str | Path, robot=None) -> Scenario:
+def load_scenario(path: str | Path, robot=None, warnings: list[str] | None = None) -> Scenario:
     """Load and validate a scenario file, or raise ConfigError with a one-line message.
 
-    With `robot` (a RobotConfig), wheel references are checked against its wheels too.
+    With `robot` (a RobotConfig), wheel references are checked against its wheels too, and the
+    one-line warnings of `twist_warnings` are appended to `warnings` if it is given.
     """
     data, text = read_yaml(path)
     sc = validate(Scenario, data, str(path), text)
     if robot is not None:
         check_wheels(sc, robot, str(path), text)
+        if warnings is not None:
+            warnings.extend(twist_warnings(sc, robot, str(path), text))
     return sc
 
 
+#: wheel roles: a direction in the body frame (REP-103: x forward, y left). A role names the
+#: wheel whose contact point lies furthest in that direction from the robot's centre (largest
+#: projection p · u; a tie goes to the lowest slot), so one scenario runs on any robot.
+ROLES: dict[str, tuple[float, float]] = {
+    "front": (1.0, 0.0), "rear": (-1.0, 0.0), "left": (0.0, 1.0), "right": (0.0, -1.0),
+    "front_left": (math.sqrt(0.5), math.sqrt(0.5)), "front_right": (math.sqrt(0.5), -math.sqrt(0.5)),
+    "rear_left": (-math.sqrt(0.5), math.sqrt(0.5)), "rear_right": (-math.sqrt(0.5), -math.sqrt(0.5)),
+}
+
+
+def role_slot(role: str, robot) -> int:
+    """The slot of the wheel a role names on this robot (see ROLES)."""
+    ux, uy = ROLES[role]
+    proj = [w.position_m[0] * ux + w.position_m[1] * uy for w in robot.wheels]
+    best = max(proj)
+    return next(i for i, p in enumerate(proj) if p >= best - 1e-9)
+
+
 def wheel_slot(ref, robot) -> int | None:
-    """Slot of a wheel given by name or slot number, or None if the robot has no such wheel."""
+    """Slot of a wheel given by slot number, by name, or by role (a name wins over a role of the
+    same spelling), or None if it names no wheel of this robot."""
     names = [w.name for w in robot.wheels]
     if isinstance(ref, int):
         return ref if 0 <= ref < len(names) else None
-    return names.index(ref) if ref in names else None
+    if ref in names:
+        return names.index(ref)
+    if ref in ROLES:
+        return role_slot(ref, robot)
+    return None
+
+
+def resolved_roles(sc: Scenario, robot) -> list[str]:
+    """One phrase per event whose `wheel:` is a role, not a wheel of this robot: what it chose."""
+    names = [w.name for w in robot.wheels]
+    out = []
+    for i, ev in enumerate(sc.events):
+        if isinstance(ev.wheel, str) and ev.wheel not in names and ev.wheel in ROLES:
+            k = role_slot(ev.wheel, robot)
+            out.append(f"events[{i}] {ev.wheel} = {names[k]} (slot {k})")
+    return out
 
 
 def check_wheels(sc: Scenario, robot, source: str, text: str = "") -> None:
-    """Every event's `wheel:` must name a wheel of the robot."""
-    from firmware.config import ConfigError, _line_map
-
+    """Every event's `wheel:` must name a wheel of the robot (by slot, name or role)."""
     lines = _line_map(text) if text else {}
     for i, ev in enumerate(sc.events):
         if ev.wheel is not None and wheel_slot(ev.wheel, robot) is None:
             line = lines.get(("events", i, "wheel")) or lines.get(("events", i))
             where = f"{source}:{line}" if line else source
             raise ConfigError(f"{where}: events[{i}].wheel: no wheel {ev.wheel!r} on {robot.name} "
-                              f"(wheels: {', '.join(w.name for w in robot.wheels)}; or a slot 0..{len(robot.wheels) - 1})")
+                              f"(wheels: {', '.join(w.name for w in robot.wheels)}; or a slot "
+                              f"0..{len(robot.wheels) - 1}; or a role: {', '.join(ROLES)})")
+
+
+def twist_warnings(sc: Scenario, robot, source: str = "", text: str = "") -> list[str]:
+    """One line per phase whose twist the robot cannot follow as written: beyond the wire range
+    of TwistCommand (the host saturates it), beyond controller.max_linear_speed_m_s /
+    max_angular_speed_rad_s, or needing a wheel faster than max_wheel_speed_rad_s (the
+    controller scales it as a whole; field twists: at the worst heading)."""
+    from bus.codec import protocol
+
+    codec = protocol()["TwistCommand"]
+    rng = {n: (codec.signal(n).minimum, codec.signal(n).maximum) for n in ("vx", "vy", "wz")}
+    cc = robot.controller
+    kin = robot.kinematics()
+    lines = _line_map(text) if text else {}
+    out = []
+    for i, ph in enumerate(sc.phases):
+        if not ph.stream:
+            continue
+        vx, vy, wz = ph.twist
+        why = []
+        wire = [n for n, v in zip(("vx", "vy", "wz"), ph.twist) if not rng[n][0] <= v <= rng[n][1]]
+        if wire:
+            why.append(f"{', '.join(wire)} beyond the wire range of TwistCommand "
+                       f"({', '.join(f'{n} {rng[n][0]:g}..{rng[n][1]:g}' for n in wire)}): sent saturated")
+            vx, vy, wz = (min(max(v, rng[n][0]), rng[n][1]) for n, v in zip(("vx", "vy", "wz"), (vx, vy, wz)))
+        lin = math.hypot(vx, vy)
+        if lin > cc.max_linear_speed_m_s + 1e-9:
+            why.append(f"speed {lin:.4g} m/s > controller.max_linear_speed_m_s {cc.max_linear_speed_m_s:g}")
+        if abs(wz) > cc.max_angular_speed_rad_s + 1e-9:
+            why.append(f"|wz| {abs(wz):.4g} rad/s > controller.max_angular_speed_rad_s {cc.max_angular_speed_rad_s:g}")
+        if not why:  # within the speed limits: can every wheel follow it?
+            headings = [2.0 * math.pi * k / 72 for k in range(72)] if ph.frame == "field" else [0.0]
+            need = max(max(abs(s) for s in kin.ik_field(vx, vy, wz, h)) for h in headings)
+            if need > cc.max_wheel_speed_rad_s + 1e-9:
+                why.append(f"needs a wheel at {need:.4g} rad/s > controller.max_wheel_speed_rad_s "
+                           f"{cc.max_wheel_speed_rad_s:g}" + (" (at the worst heading)" if ph.frame == "field" else ""))
+        if why:
+            line = lines.get(("phases", i, "twist")) or lines.get(("phases", i))
+            where = f"{source}:{line}: " if source and line else f"{source}: " if source else ""
+            out.append(f"{where}phases[{i}].twist: ({', '.join(f'{v:g}' for v in ph.twist)}) on {robot.name}: "
+                       + "; ".join(why) + "; the controller scales it down, keeping its direction")
+    return out
 
 
 def demo() -> Scenario:

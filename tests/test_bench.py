@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from firmware.clock import SimClock
 from firmware.config import load_robot
 from sim.bench import Bench
 from sim.scenario import Scenario
@@ -32,7 +33,9 @@ FAULTY = Scenario.model_validate({"name": "faulty", "phases": [{"name": "fwd", "
 @pytest.mark.parametrize("scenario", [SHORT, FAULTY], ids=["plain", "behind-fault-injectors"])
 @pytest.mark.parametrize("realtime", [False, True], ids=["lockstep", "realtime-virtual"])
 def test_no_receive_queue_grows_and_the_host_sees_the_controller_state(cfg, realtime, scenario):
-    b = Bench(cfg, scenario, realtime=realtime)
+    # the real-time schedule on python-can's virtual bus, on a clock this test controls (a machine
+    # that takes no time), so that the counts are the schedule's, not this machine's speed
+    b = Bench(cfg, scenario, realtime=realtime, clock=SimClock() if realtime else None)
     r = b.run()
     assert len(r.frames) > 1000
     assert _queued(b.host.sender.bus) == 0           # was: every frame of the run, never read
@@ -49,20 +52,66 @@ def test_the_lockstep_host_is_only_delivered_what_it_reads(cfg):
     assert b.host.rx_frames == states                # its acceptance filter: ControllerState only
 
 
-def test_real_time_wakes_once_per_controller_period_and_starts_at_zero(cfg):
-    b = Bench(cfg, SHORT, realtime=True)
+RT_TASKS = ["controller", "plant", "driver0", "driver1", "driver2", "driver3"]
+
+
+def test_real_time_runs_the_controller_first_and_wakes_once_per_period(cfg):
+    b = Bench(cfg, SHORT, realtime=True, clock=SimClock())
+    r = b.run()
+    names = [t.name for t in b.sched.tasks]
+    assert names[:6] == RT_TASKS                     # the controller owns the deadline: first
+    tasks = r.scheduler_stats["tasks"]
+    assert tasks["plant"]["period_s"] == pytest.approx(1e-3)   # two 0.5 ms plant steps per wake-up
+    for name in RT_TASKS:                            # every 1 ms slot of the 0.4 s run, from t = 0
+        assert tasks[name]["ticks"] == 401 and tasks[name]["skipped"] == 0, name
+    assert b.plant.time == pytest.approx(0.4, abs=1e-12)
+
+
+def test_real_time_on_a_slow_machine_accounts_for_every_slot(cfg):
+    # a machine that stalls for 3.5 ms inside the plant step at t = 0.1 s, and runs every tick of
+    # the controller 0.3 ms long after t = 0.3 s: overruns and skipped slots, all accounted for
+    clock = SimClock()
+    b = Bench(cfg, SHORT, realtime=True, clock=clock)
+    advance = b.plant.advance
+
+    def slow_plant(now):
+        advance(now)
+        if abs(now - 0.1) < 1e-9:
+            clock.advance(0.0035)
+    b.plant.advance = slow_plant
+    tick = b.controller.tick
+
+    def slow_controller(now):
+        tick(now)
+        if now >= 0.3:
+            clock.advance(0.0012)                    # longer than its 1 ms period
+    b.controller.tick = slow_controller
     r = b.run()
     tasks = r.scheduler_stats["tasks"]
-    c, plant = tasks["controller"], tasks["plant"]
-    assert plant["period_s"] == pytest.approx(1e-3)  # two 0.5 ms plant steps per wake-up
-    assert c["ticks"] + c["skipped"] >= 395          # every 1 ms slot of the 0.4 s run, from t = 0
-    for i in range(4):
-        d = tasks[f"driver{i}"]
-        assert d["ticks"] + d["skipped"] >= 395
-    # the plant still takes its fixed 0.5 ms steps, up to the last wake-up
+    for name in RT_TASKS:
+        t = tasks[name]
+        assert t["ticks"] + t["skipped"] == b.sched.task(name).k, name
+        assert t["ticks"] + t["skipped"] >= 401, name           # nothing lost, from t = 0
+        assert t["skipped"] > 0 and t["overruns"] > 0, name
+    c = tasks["controller"]
+    # from t = 0.3 s every controller tick overruns (1.2 ms > 1 ms) and skips the next slot
+    assert c["overruns"] >= 50 and c["late_us_max"] > 0
+    # the plant catches up in its fixed steps, whatever the wake-ups were
     steps = b.plant.time / cfg.plant.step_s
-    assert steps == pytest.approx(round(steps), abs=1e-6)
-    assert 0.399 <= b.plant.time <= 0.4 + cfg.plant.step_s + 1e-9
+    assert steps == pytest.approx(round(steps), abs=1e-6) and b.plant.time >= 0.4 - 1e-9
+
+
+def test_real_time_on_the_wall_clock_starts_at_zero_and_runs_or_skips_every_slot(cfg):
+    b = Bench(cfg, SHORT, realtime=True)            # this machine, at whatever speed it has now
+    r = b.run()
+    tasks = r.scheduler_stats["tasks"]
+    for name in RT_TASKS:
+        t = tasks[name]
+        # every slot from t = 0 is run or skipped (was: the setup time's slots were neither)
+        assert t["ticks"] > 0 and t["ticks"] + t["skipped"] == b.sched.task(name).k >= 401, name
+    steps = b.plant.time / cfg.plant.step_s
+    assert steps == pytest.approx(round(steps), abs=1e-6)     # fixed steps, never a partial one
+    assert r.wall_s >= r.sim_s                                 # paced: never faster than the clock
 
 
 def test_the_host_survives_a_broken_interface_and_bad_state_frames(cfg):

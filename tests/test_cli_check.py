@@ -16,7 +16,9 @@ KIWI = (ROOT / "configs" / "kiwi3.yaml").read_text()
 
 
 def holocart(*args: str) -> subprocess.CompletedProcess:
-    exe = shutil.which("holocart")
+    # the console script of this interpreter (this checkout), not whichever is first on PATH
+    here = Path(sys.executable).with_name("holocart")
+    exe = str(here) if here.exists() else shutil.which("holocart")
     cmd = [exe] if exe else [sys.executable, "-m", "sim.cli"]
     return subprocess.run(cmd + list(args), capture_output=True, text=True, cwd=ROOT, timeout=120)
 

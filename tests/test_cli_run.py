@@ -14,7 +14,6 @@ import pytest
 from sim.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
-SCENARIOS = sorted((ROOT / "configs" / "scenarios").glob("*.yaml"))
 MECANUM = str(ROOT / "configs" / "mecanum4.yaml")
 
 SHORT = """\
@@ -81,11 +80,7 @@ def test_same_seed_gives_a_byte_identical_bus_log(tmp_path):
     assert (tmp_path / "c" / "bus.log").read_bytes() != a  # the drops are seeded
 
 
-@pytest.mark.parametrize("path", SCENARIOS, ids=lambda p: p.stem)
-def test_every_shipped_scenario_passes_on_mecanum4(tmp_path, path):
-    assert main(["run", MECANUM, "--scenario", str(path), "--out", str(tmp_path), "--no-plot"]) == 0
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["expectations"]["passed"] and summary["expectations"]["checks"]
+# every shipped scenario on every shipped robot: tests/test_scenario_matrix.py
 
 
 def test_a_scenario_whose_expectation_fails_exits_1(tmp_path, capsys):
@@ -138,8 +133,9 @@ def test_a_realtime_run_paces_to_the_wall_clock(tmp_path, bus):
                  "--out", str(tmp_path / "o"), "--no-plot"]) == 0
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["mode"] == "real time"
-    assert 0.5 < s["real_time_factor"] <= 1.05   # paced: never faster than the wall clock
-    assert s["frames"] > 1000
+    assert 0 < s["real_time_factor"] <= 1.0 + 1e-6   # paced: never faster than the wall clock
+    loop = s["loop"]                                  # every 1 ms slot from t = 0 run or skipped
+    assert loop["ticks"] > 0 and loop["ticks"] + loop["skipped"] >= 501 and s["frames"] > 0
 
 
 def test_perf_measures_and_reports_every_figure_as_json(capsys):

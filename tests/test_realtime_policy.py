@@ -158,7 +158,9 @@ def test_a_node_reports_the_policy_it_got_in_its_stats(capsys):
     assert s["realtime"]["gc_frozen"] is True
     assert s["realtime"]["cpus"] == ([cpu] if cpu is not None else [])
     c = s["scheduler"]["tasks"]["controller"]
-    assert c["ticks"] > 0 and c["ticks"] + c["skipped"] >= 180    # every 1 ms slot of 0.2 s accounted for
+    # every 1 ms slot of the 0.2 s, from t = 0 (slots 0..200), run or skipped: the setup before the
+    # loop started is not run time (was: its slots were neither run nor skipped)
+    assert c["ticks"] > 0 and c["ticks"] + c["skipped"] >= 201
 
 
 def test_a_polling_clock_never_sleeps_and_still_keeps_the_grid(monkeypatch):

@@ -33,9 +33,12 @@ def test_sim_clock_moves_only_forward_and_only_when_told():
 
 def test_real_clock_starts_at_zero_and_never_wakes_early():
     for spin in (0.0, DEFAULT_SPIN_S):
+        m0 = time.monotonic_ns()
         c = RealClock(spin_s=spin)
-        t0 = c.now()
-        assert 0.0 <= t0 < 0.05 and not c.simulated
+        t0_ns = c.now_ns()
+        m1 = time.monotonic_ns()
+        assert 0 <= t0_ns <= m1 - m0 and not c.simulated     # zero at construction
+        t0 = t0_ns / 1e9
         for k in range(1, 6):
             deadline = t0 + 0.002 * k
             c.sleep_until(deadline)
@@ -298,15 +301,15 @@ def test_stats_are_a_plain_json_dict():
 def test_optional_thread_cpu_time_per_tick():
     s = Scheduler(SimClock(), cpu_time=True)
 
-    def busy(now):
-        t = time.perf_counter_ns()
-        while time.perf_counter_ns() - t < 100_000:
+    def busy(now):   # 0.1 ms of this thread's own CPU time, however long a busy machine makes it
+        t = time.thread_time_ns()
+        while time.thread_time_ns() - t < 100_000:
             pass
 
     s.add("busy", 0.001, busy)
     s.run_until(0.009)
     st = s.stats()["tasks"]["busy"]
-    assert st["cpu_us_max"] >= st["cpu_us_mean"] > 50.0
+    assert st["cpu_us_max"] >= st["cpu_us_mean"] >= 100.0
     assert Scheduler(SimClock()).stats()["tasks"] == {}
     s2 = Scheduler(SimClock())
     s2.add("x", 0.001, lambda now: None)
@@ -331,18 +334,40 @@ def test_real_time_run_keeps_the_rate_and_measures_lateness():
     s = Scheduler(clock)
     times = []
     phase = to_ns(clock.now() + 0.005) / 1e9
-    s.add("t", 0.002, times.append, phase_s=phase)
+    task = s.add("t", 0.002, times.append, phase_s=phase)
+    k0 = task.k     # 0, unless this machine took longer than 5 ms to get here: then later slots
     t_end = phase + 0.099  # slots phase + k * 2 ms, k = 0..49
-    wall0 = time.monotonic()
     s.run_until(t_end)
-    wall = time.monotonic() - wall0
     st = s.stats()
     assert st["clock"] == "real"
     t = st["tasks"]["t"]
-    assert t["ticks"] + t["skipped"] == 50
+    # every slot run or skipped (a last late tick may also skip slots past the end)
+    assert t["ticks"] + t["skipped"] == task.k - k0 >= 50 - k0
     assert all(b > a for a, b in zip(times, times[1:]))
-    assert clock.now() >= t_end and wall < 1.0
+    assert all(tk >= phase + 0.002 * k0 - 1e-9 for tk in times)  # never before its slot
+    assert clock.now() >= t_end
     assert t["late_samples"] == t["ticks"] and t["late_us_p50"] >= 0.0
+
+
+def test_start_over_puts_every_task_on_its_first_slot_after_a_restart():
+    clock = RealClock()
+    s = Scheduler(clock)
+    time.sleep(0.003)                              # setup takes a while after the clock started
+    a = s.add("a", 0.001, lambda now: None)
+    b = s.add("b", 0.002, lambda now: None, phase_s=0.0005)
+    assert a.k >= 3 and b.k >= 2                   # registered late: the setup's slots are gone
+    clock.restart()
+    s.start_over()
+    assert (a.k, a.deadline_ns, b.k, b.deadline_ns) == (0, 0, 0, 500_000)
+    assert s.next_deadline() == 0.0
+    s.run_until(0.01)
+    st = s.stats()["tasks"]
+    # every slot from 0 run or skipped: a (0..10 ms) and b (0.5..8.5 ms), and the slots a last
+    # late tick skipped past the end
+    assert st["a"]["ticks"] + st["a"]["skipped"] == a.k >= 11
+    assert st["b"]["ticks"] + st["b"]["skipped"] == b.k >= 5
+    with pytest.raises(RuntimeError):
+        s.start_over()                             # only before the first run
 
 
 def test_real_time_overrun_is_a_tick_that_ends_after_its_next_deadline():

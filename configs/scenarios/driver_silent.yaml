@@ -1,6 +1,7 @@
 # One driver stops talking (its board hangs and its power stage is off): the controller sees no
 # feedback for longer than controller.feedback_timeout_s, latches FAULT and commands every wheel
-# zero; the other drivers brake the robot to rest.
+# zero; the other drivers brake the robot to rest. `wheel: rear_left` is a role on robots without
+# a wheel of that name: the wheel whose contact point lies furthest rear-left (kiwi3: rear, hex6: w2).
 name: driver_silent
 description: rear_left driver hangs at 2 s while driving forward
 phases:

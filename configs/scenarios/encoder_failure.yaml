@@ -1,5 +1,6 @@
 # An encoder dies while the robot accelerates: the driver sees no counts while driving hard,
 # latches encoder loss, and reports it; the controller latches FAULT (driver error).
+# `wheel: front_left` is a role on robots without a wheel of that name (kiwi3: left, hex6: w1).
 name: encoder_failure
 description: front_left encoder dead from 1 s, then a hard acceleration
 phases:
