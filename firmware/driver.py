@@ -128,6 +128,8 @@ STOP_HOLD_MAX_S = 1.0
 #: momentum that spins a wheel up again once its torque is off (a diagonal on Mecanum turns only
 #: two of the four wheels), so every wheel holds zero until the robot is really at rest.
 STOP_SETTLE_S = 0.1
+#: once a stop ramp holds zero, the velocity integrator decays with this time constant
+INTEGRATOR_BLEED_S = 0.02
 #: a tick interval is a loop overrun when the wheel, at this multiple of the top speed (the larger
 #: of the motor's free speed and max_speed_rad_s), could move the encoder counter half its range
 GAP_SPEED_MARGIN = 1.5
@@ -357,6 +359,8 @@ class MotorDriver(Node):
         #: In ENABLED (watchdog, QUICK_STOP) the driver disables itself at standstill; in FAULT
         #: (a ramp-mode fault) it takes the torque off and stays in FAULT.
         self._braking = False
+        self._bleed_dt = -1.0
+        self._bleed_k = 1.0
         self._stop_zero_since = -1.0
         self._still_since = -1.0
         self._oc_since = -1.0           # -1: condition not present
@@ -442,6 +446,13 @@ class MotorDriver(Node):
     def on_id_clash(self, frame_id: int) -> None:
         """Another node sends this driver's own frames (e.g. a second driver with our node id)."""
         self._latch(self._E_CLASH, self._now)
+
+    def _bleed(self, dt: float) -> float:
+        """Integrator decay factor over dt once a stop ramp holds zero (INTEGRATOR_BLEED_S)."""
+        if dt != self._bleed_dt:
+            self._bleed_dt = dt
+            self._bleed_k = math.exp(-dt / INTEGRATOR_BLEED_S)
+        return self._bleed_k
 
     def _ramp(self, dt: float) -> tuple[float, float]:
         """One step of the stop ramp: the target moves to zero at the ramp rate; (target, ff)."""
@@ -617,6 +628,10 @@ class MotorDriver(Node):
             if self._braking:
                 t, ff = self._ramp(dt)
                 if t == 0.0:
+                    # holding zero: let the integrator go (it wound up against the other wheels
+                    # while each ramped from its own speed; kept, it would hold opposing torques
+                    # that kick the robot when the drivers let go one by one)
+                    self._integ *= self._bleed(dt)
                     if self._stop_zero_since < 0.0:
                         self._stop_zero_since = now
                     if abs(self._speed) > self._zero_band:

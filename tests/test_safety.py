@@ -428,3 +428,21 @@ def test_a_driver_error_that_persists_after_the_activation_still_faults_the_cont
     assert r.state == "ACTIVE"                     # within the grace: may be stale feedback
     r.run(CTL_CFG.controller.feedback_timeout_s)
     assert r.state == "FAULT" and "driver_error" in r.ctl.faults
+
+
+def test_once_a_stop_ramp_holds_zero_the_integrator_lets_go(make_rig):
+    """Wound up while each wheel ramped from its own speed, a held integrator would keep torques
+    that kick the robot when the drivers let go one by one (hex6 after an e-stop)."""
+    from firmware.driver import INTEGRATOR_BLEED_S
+
+    rig = make_rig()
+    rig.motor.load_nm = 0.3                      # a steady load: the integrator carries it
+    rig.enable(8.0, settle_s=0.5)
+    assert rig.drv._integ > 0.1
+    rig.estop()
+    rig.motor.load_nm = 0.0                      # the torque it held is now against nothing
+    zero_at = rig.run_until(lambda r: r.drv.target_speed_rad_s == 0.0, 0.2)
+    held = rig.drv._integ
+    rig.run(3 * INTEGRATOR_BLEED_S)
+    assert rig.drv.quick_stopping and abs(rig.drv._integ) < abs(held) * 0.1 + 1e-6
+    assert zero_at < 0.6

@@ -14,8 +14,8 @@ import textwrap
 
 import pytest
 
-from test_nodes_vcan import (CFG, FAULT_BIT, FB_STATE, FEEDBACK, P, REPORT_MARGIN_S, ST, ST_STATE, Rig,
-                             first_state, last_frame_time, rig)  # noqa: F401 (fixture)
+from test_nodes_vcan import (CFG, FAULT_BIT, FB_STATE, FEEDBACK, P, REPORT_TICKS, ST, ST_STATE, Rig,
+                             first_state, rig)  # noqa: F401 (fixture)
 
 pytestmark = pytest.mark.vcan
 
@@ -89,7 +89,10 @@ def test_spoofed_setpoints_then_a_flood_leave_the_robot_at_rest_and_every_node_r
         (t for t, v in cap.decoded(sp.name) if abs(v["speed_0"] - 10.0) < 1e-9), None))
     t_fault, fault = cap.wait_for("ControllerState FAULT with the id clash bit", lambda: first_state(
         cap, t_spoof, lambda v: v["state"] == ST_STATE["FAULT"] and v["fault"] & FAULT_BIT["id clash"]))
-    assert t_fault - t_spoof <= REPORT_MARGIN_S + 0.5
+    # reported within a state period of controller ticks (counted on the setpoint group the
+    # spoofer does not use, so that a stalled machine sends fewer ticks instead of failing)
+    ticks = len(cap.decoded("WheelSetpoints_1", t_spoof, t_fault))
+    assert ticks <= REPORT_TICKS + 1, f"the clash was reported {ticks} controller ticks after it"
     assert fault["id_clashes"] > 0
     qs = P.value("DriverCommand", "command", "QUICK_STOP")
     assert any(v["command"] == qs for _, v in cap.decoded("DriverCommand", t_spoof))
