@@ -134,3 +134,30 @@ def rig_holocart() -> list[str]:
     from test_nodes_vcan import _holocart
 
     return _holocart()
+
+
+def test_reset_enable_after_an_estop_brings_the_robot_back(rig: Rig) -> None:
+    """`holocart reset --enable` sends RESET and ENABLE back to back: the drivers' feedback sent
+    before they saw CLEAR_ERRORS still says FAULT, and must not re-latch the controller."""
+    rig.start(drivers=True)
+    cap = rig.cap
+    rig.cli("twist", "0.2", "0", "0", "--for", "0.5", "--bus", rig.bus, "--rate", "20")
+    rig.cli("estop", "--bus", rig.bus)
+    t_estop = cap.wait_for("the EStop frame", lambda: next((t for t, _ in cap.decoded("EStop")), None))
+    cap.wait_for("every driver in FAULT", lambda: all(
+        any(v["state"] == FB_STATE["FAULT"] for _, v in cap.decoded(n, t_estop)) for n in FEEDBACK))
+    rig.cli("reset", "--enable", "--bus", rig.bus)
+    cmds = cap.wait_for("RESET and ENABLE", lambda: (lambda c: c if len(c) >= 3 else None)(
+        cap.decoded("ControllerCommand")))
+    t_enable = cmds[-1][0]
+    assert [v["command"] for _, v in cmds[-2:]] == [P.value("ControllerCommand", "command", n)
+                                                     for n in ("RESET", "ENABLE")]
+    t_active, _ = cap.wait_for("ControllerState ACTIVE after the recovery", lambda: first_state(
+        cap, t_enable, lambda v: v["state"] == ST_STATE["ACTIVE"]))
+    # and it stays there: a second of state frames without a fault
+    cap.wait_for("a second of state frames", lambda: (cap.decoded(ST.name) or [(0, 0)])[-1][0] > t_active + 1.0)
+    after = cap.decoded(ST.name, t_active)
+    assert all(v["state"] == ST_STATE["ACTIVE"] and v["fault"] == 0 for _, v in after), after[:3]
+    for name in FEEDBACK:
+        assert cap.decoded(name, t_active + 0.5)[-1][1]["state"] == FB_STATE["ENABLED"]
+    rig.stop_capture()
