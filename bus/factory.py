@@ -11,14 +11,30 @@ A bus spec is ``INTERFACE[:CHANNEL][,KEY=VALUE...]``::
 Values are parsed as int, float, true/false/none where they look like one, else kept as text.
 The config's ``bus:`` section gives the defaults: interface, channel, bitrate and ``options``
 (extra keyword arguments, used only when the spec names the same interface as the config).
+
+Where the settings come from, first match wins per setting (:func:`resolve_bus`):
+
+1. ``--bus SPEC`` (what the user typed for this command);
+2. python-can's own configuration, for the commands that talk to a bus other programs share
+   (``python_can=True``: the node and host commands): ``CAN_INTERFACE`` / ``CAN_CHANNEL`` /
+   ``CAN_BITRATE`` / ``CAN_CONFIG``, ``~/.canrc`` and the other files ``can.util.load_config``
+   reads: the machine's adapter, set up once for every python-can program;
+3. the robot config's ``bus:`` section (what the robot file was written for).
+
+The bus is then opened with exactly that (``ignore_config=True``): nothing else is merged in
+behind the user's back.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import can
+
+from firmware.config import MAX_BITRATE, MIN_BITRATE
 
 
 class BusError(ValueError):
@@ -51,6 +67,17 @@ def _value(text: str) -> Any:
     return text.strip()
 
 
+#: keyword arguments a spec may not give, and why (a spec's values are text: these need objects,
+#: or have their own place in the spec)
+_RESERVED = {
+    "interface": "give the interface first: INTERFACE[:CHANNEL]",
+    "channel": "give the channel after the interface: INTERFACE:CHANNEL",
+    "clock": "the lockstep bus takes its clock from the command that runs it",
+    "ignore_config": "holocart resolves the bus settings itself",
+    "config_context": "holocart resolves the bus settings itself",
+}
+
+
 def parse_bus_spec(spec: str) -> tuple[str, str | None, dict[str, Any]]:
     """``'pcan:PCAN_USBBUS1,bitrate=500000'`` -> ``('pcan', 'PCAN_USBBUS1', {'bitrate': 500000})``."""
     if not isinstance(spec, str) or not spec.strip():
@@ -72,55 +99,148 @@ def parse_bus_spec(spec: str) -> tuple[str, str | None, dict[str, Any]]:
         key = key.strip()
         if not eq or not key.isidentifier():
             raise BusError(f"bad bus spec {spec!r}: {item.strip()!r} is not KEY=VALUE")
-        kwargs[key] = _value(val)
+        if key in _RESERVED:
+            raise BusError(f"bad bus spec {spec!r}: {key} cannot be set as KEY=VALUE: {_RESERVED[key]}")
+        value = _value(val)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise BusError(f"bad bus spec {spec!r}: {key} must be a finite number, got {val.strip()}")
+        kwargs[key] = value
     return interface, chan, kwargs
 
 
-def bus_kwargs(bus_cfg: Any, spec: str | None = None, clock: Callable[[], float] | None = None,
-               **extra: Any) -> tuple[str, dict[str, Any]]:
-    """(interface, keyword arguments for ``can.Bus``) from the config and an optional spec."""
+def _configured_interface() -> Any:
+    """The interface python-can's configuration names (can.rc, environment, files), or None."""
+    for src in (can.rc, can.util.load_environment_config(), can.util.load_file_config()):
+        value = src.get("interface") or src.get("bustype")
+        if value:
+            return value
+    return None
+
+
+def python_can_config() -> dict[str, Any]:
+    """What python-can's own configuration says, through ``can.util.load_config``: ``can.rc``,
+    ``CAN_INTERFACE`` / ``CAN_CHANNEL`` / ``CAN_BITRATE`` / ``CAN_CONFIG``, then the files
+    (``~/can.conf``, ``/etc/can.conf``, ``~/.can``, ``~/.canrc`` on Linux). ``{}`` when it names
+    no interface (its other settings alone do not say which bus to open)."""
+    try:
+        conf = dict(can.util.load_config())
+    except can.CanInterfaceNotImplementedError:
+        named = _configured_interface()
+        if not named:
+            return {}
+        raise BusError(f"python-can configuration (CAN_INTERFACE or ~/.canrc) names unknown CAN interface "
+                       f"{named!r} (known: {', '.join(known_interfaces())})") from None
+    except (ValueError, TypeError) as exc:  # e.g. CAN_CONFIG that is not JSON, a bad port or state
+        raise BusError(f"python-can configuration (CAN_* variables or ~/.canrc): {_first_line(exc)}") from None
+    if not conf.get("interface"):
+        return {}
+    return {k: v for k, v in conf.items() if v is not None}
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+@dataclass(frozen=True)
+class BusChoice:
+    """The bus a command will open: interface, ``can.Bus`` keyword arguments, and where the
+    interface came from (``--bus``, ``python-can config`` or ``robot config``)."""
+
+    interface: str
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    source: str = "robot config"
+
+    @property
+    def channel(self) -> Any:
+        return self.kwargs.get("channel")
+
+    @property
+    def bitrate(self) -> int | None:
+        return self.kwargs.get("bitrate")
+
+    def describe(self) -> str:
+        """e.g. "socketcan channel 'vcan0'"."""
+        return f"{self.interface} channel {self.channel!r}" if self.channel is not None else self.interface
+
+    @property
+    def in_process(self) -> bool:
+        """True for the buses that only reach buses of this same process (virtual, lockstep)."""
+        return self.interface in ("virtual", "lockstep")
+
+
+def resolve_bus(bus_cfg: Any, spec: str | None = None, *, python_can: bool = False,
+                clock: Callable[[], float] | None = None, **extra: Any) -> BusChoice:
+    """The bus settings: ``spec`` (``--bus``) over python-can's configuration (only with
+    ``python_can=True``) over the config's ``bus:`` section. A layer that names another interface
+    than the one below it drops that layer's ``options`` (they belong to its interface).
+    Raises BusError (one line) for a bad spec, an unknown interface or a bad bitrate."""
     interface = getattr(bus_cfg, "interface", None) or "virtual"
     channel = getattr(bus_cfg, "channel", None)
     bitrate = getattr(bus_cfg, "bitrate", None)
     options = dict(getattr(bus_cfg, "options", None) or {})
+    source = "robot config"
+    layer: tuple[str, str | None, dict[str, Any]] | None = None
     if spec:
-        s_iface, s_chan, s_kwargs = parse_bus_spec(spec)
-        if s_iface != interface:
+        layer = parse_bus_spec(spec)
+        source = "--bus"
+    elif python_can:
+        conf = python_can_config()
+        if conf:
+            conf = dict(conf)
+            layer = (str(conf.pop("interface")), conf.pop("channel", None), conf)
+            source = "python-can config"
+    if layer is not None:
+        l_iface, l_chan, l_kwargs = layer
+        if l_iface != interface:
             options = {}  # the config's options belong to its own interface
-        interface = s_iface
-        if s_chan is not None:
-            channel = s_chan
-        options.update(s_kwargs)
+        interface = l_iface
+        if l_chan is not None:
+            channel = l_chan
+        options.update(l_kwargs)
     if interface not in known_interfaces():
         raise BusError(f"unknown CAN interface {interface!r} (known: {', '.join(known_interfaces())})")
     kwargs: dict[str, Any] = {}
     if channel is not None:
         kwargs["channel"] = channel
     if bitrate is not None:
-        kwargs["bitrate"] = int(bitrate)
+        kwargs["bitrate"] = bitrate
     kwargs.update(options)
+    if "bitrate" in kwargs and kwargs["bitrate"] is not None:
+        b = kwargs["bitrate"]
+        if isinstance(b, bool) or not isinstance(b, int) or not MIN_BITRATE <= b <= MAX_BITRATE:
+            raise BusError(f"bitrate must be an integer {MIN_BITRATE}..{MAX_BITRATE} bit/s ({source}), got {b!r}")
     if interface == "lockstep" and clock is not None:
         kwargs["clock"] = clock
     kwargs.update(extra)
-    return interface, kwargs
+    return BusChoice(interface, kwargs, source)
+
+
+def bus_kwargs(bus_cfg: Any, spec: str | None = None, clock: Callable[[], float] | None = None,
+               **extra: Any) -> tuple[str, dict[str, Any]]:
+    """(interface, keyword arguments for ``can.Bus``) from the config and an optional spec."""
+    choice = resolve_bus(bus_cfg, spec, clock=clock, **extra)
+    return choice.interface, choice.kwargs
+
+
+def open_choice(choice: BusChoice) -> can.BusABC:
+    """Open a resolved bus with exactly its settings; any failure is one-line BusError."""
+    try:
+        return can.Bus(interface=choice.interface, ignore_config=True, **choice.kwargs)
+    except BusError:
+        raise
+    except Exception as exc:  # an interface may raise anything for a bad argument: never a traceback
+        raise BusError(f"cannot open {choice.describe()}: {_first_line(exc)}") from exc
 
 
 def open_bus(bus_cfg: Any, spec: str | None = None, clock: Callable[[], float] | None = None,
-             **extra: Any) -> can.BusABC:
-    """Open the bus of a ``BusConfig`` (``cfg.bus``), overridden by ``spec`` (``--bus``).
+             *, python_can: bool = False, **extra: Any) -> can.BusABC:
+    """Open the bus of a ``BusConfig`` (``cfg.bus``), overridden by ``spec`` (``--bus``) and,
+    with ``python_can=True``, by python-can's own configuration (see :func:`resolve_bus`).
 
     ``clock`` is used by the lockstep interface only (the simulated time); ``extra`` keyword
     arguments go to ``can.Bus`` last (e.g. ``receive_own_messages=True``). Raises
     :class:`BusError` (a ValueError with a one-line message) for a bad spec, an unknown
     interface, or a bus python-can cannot open.
     """
-    interface, kwargs = bus_kwargs(bus_cfg, spec, clock, **extra)
-    try:
-        return can.Bus(interface=interface, **kwargs)
-    except BusError:
-        raise
-    except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
-        chan = kwargs.get("channel")
-        where = f"{interface} channel {chan!r}" if chan is not None else interface
-        text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise BusError(f"cannot open {where}: {text}") from exc
+    return open_choice(resolve_bus(bus_cfg, spec, python_can=python_can, clock=clock, **extra))

@@ -2,8 +2,8 @@
 
 Every frame with its id, name, sender, period (nominal, and the config field that sets it),
 DLC, worst-case length, and its signals: bit layout (DBC start|length@order, plus the bits it
-covers), type, scale and offset, range, unit and value table. ``--json`` prints the same as JSON;
-``--layout`` adds a byte-by-byte bit map; ``--message`` filters (shell-style patterns).
+covers), type, scale and offset, range, unit and value table. --json prints the same as JSON;
+--layout adds a byte-by-byte bit map; --message filters (shell-style patterns).
 """
 
 from __future__ import annotations

@@ -2,13 +2,20 @@
 
 Every part (model, controller, drivers, plant, bus) reads the same `RobotConfig`. Units are SI
 and carried in the field names (`radius_m`, `mass_kg`); angles people write are in degrees
-(`*_deg`) and exposed in radians by properties. Errors are one line:
-`configs/x.yaml:14: wheels[2].radius_m: must be > 0, got -0.05`.
+(`*_deg`) and exposed in radians by properties. Every number is finite and within a physical
+range (the bounds below). Errors are one line:
+`configs/x.yaml:14: wheels[2].radius_m: must be >= 0.005, got -0.05`.
+
+Files are read defensively: at most MAX_FILE_BYTES, UTF-8 (or UTF-16/32, detected as YAML 1.2
+says), nesting at most MAX_DEPTH deep and aliases expanding to at most MAX_NODES nodes,
+all checked on the event stream before any tree is built.
 """
 
 from __future__ import annotations
 
+import codecs
 import difflib
+import functools
 import math
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -18,7 +25,23 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 PosFloat = Annotated[float, Field(gt=0)]
 NonNegFloat = Annotated[float, Field(ge=0)]
-Point = tuple[float, float]
+
+
+def Bounded(*, gt: float | None = None, ge: float | None = None, le: float | None = None,
+            lt: float | None = None, kind: type = float) -> Any:
+    """A number within physical bounds (and finite: the models refuse NaN and infinity)."""
+    return Annotated[kind, Field(gt=gt, ge=ge, le=le, lt=lt)]
+
+
+# Bounds shared by several fields (SI). Generous for any cart a person builds, tight enough that
+# no derived quantity (periods, squares, 1/x) overflows or divides by ~0.
+Length = Bounded(ge=-100.0, le=100.0)            # a coordinate in the body frame, m
+WorldLength = Bounded(ge=-10_000.0, le=10_000.0)  # a coordinate in the world (arena), m
+Angle = Bounded(ge=-360.0, le=360.0)             # deg
+Rate = Bounded(ge=0.1, le=10_000.0)              # a loop or transmit rate, Hz
+Timeout = Bounded(ge=1e-3, le=3600.0)            # s
+Point = tuple[Length, Length]
+WorldPoint = tuple[WorldLength, WorldLength]
 
 
 class ConfigError(ValueError):
@@ -26,23 +49,42 @@ class ConfigError(ValueError):
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class _FieldError(ValueError):
+    """A rule across fields failed; `loc` (relative to the model that raised it) names the field
+    to report, so the message carries its line."""
+
+    def __init__(self, loc: tuple, msg: str):
+        super().__init__(msg)
+        self.loc = loc
 
 
 # --- motor and gearbox ---------------------------------------------------------------------------
 
+TorqueConstant = Bounded(ge=1e-4, le=10.0)     # N·m/A
+Resistance = Bounded(ge=1e-4, le=1000.0)        # ohm
+Voltage = Bounded(ge=0.1, le=1000.0)            # V
+Current = Bounded(ge=1e-3, le=1000.0)           # A
+GearRatio = Bounded(ge=0.1, le=1000.0)
+Efficiency = Bounded(ge=0.01, le=1.0)
+RotorInertia = Bounded(ge=0.0, le=1.0)          # kg·m², at the motor shaft
+WheelInertia = Bounded(ge=0.0, le=100.0)        # kg·m²
+EncoderCpr = Bounded(ge=1, le=1_000_000, kind=int)
+
 class MotorConfig(_Model):
     """DC motor, gearbox and encoder of one wheel (shared defaults, per-wheel overrides)."""
 
-    torque_constant_nm_per_a: PosFloat = 0.0385
-    resistance_ohm: PosFloat = 0.6
-    supply_voltage_v: PosFloat = 24.0
-    current_limit_a: PosFloat = 8.0
-    gear_ratio: PosFloat = 19.0
-    gear_efficiency: Annotated[float, Field(gt=0, le=1)] = 1.0
-    rotor_inertia_kgm2: NonNegFloat = 1.2e-5
-    wheel_inertia_kgm2: NonNegFloat = 1.0e-3
-    encoder_cpr: Annotated[int, Field(gt=0)] = 4096
+    torque_constant_nm_per_a: TorqueConstant = 0.0385
+    resistance_ohm: Resistance = 0.6
+    supply_voltage_v: Voltage = 24.0
+    current_limit_a: Current = 8.0
+    gear_ratio: GearRatio = 19.0
+    gear_efficiency: Efficiency = 1.0
+    rotor_inertia_kgm2: RotorInertia = 1.2e-5
+    wheel_inertia_kgm2: WheelInertia = 1.0e-3
+    encoder_cpr: EncoderCpr = 4096
     encoder_at: Literal["motor", "wheel"] = "motor"
 
     @property
@@ -72,15 +114,15 @@ class MotorConfig(_Model):
 class MotorOverride(_Model):
     """Per-wheel changes to the shared motor section; unset fields keep the shared value."""
 
-    torque_constant_nm_per_a: PosFloat | None = None
-    resistance_ohm: PosFloat | None = None
-    supply_voltage_v: PosFloat | None = None
-    current_limit_a: PosFloat | None = None
-    gear_ratio: PosFloat | None = None
-    gear_efficiency: Annotated[float, Field(gt=0, le=1)] | None = None
-    rotor_inertia_kgm2: NonNegFloat | None = None
-    wheel_inertia_kgm2: NonNegFloat | None = None
-    encoder_cpr: Annotated[int, Field(gt=0)] | None = None
+    torque_constant_nm_per_a: TorqueConstant | None = None
+    resistance_ohm: Resistance | None = None
+    supply_voltage_v: Voltage | None = None
+    current_limit_a: Current | None = None
+    gear_ratio: GearRatio | None = None
+    gear_efficiency: Efficiency | None = None
+    rotor_inertia_kgm2: RotorInertia | None = None
+    wheel_inertia_kgm2: WheelInertia | None = None
+    encoder_cpr: EncoderCpr | None = None
     encoder_at: Literal["motor", "wheel"] | None = None
 
 
@@ -89,18 +131,22 @@ class MotorOverride(_Model):
 class ChassisConfig(_Model):
     """Rigid chassis: mass, yaw inertia (default ½·M·R², thesis eq. 3.3) and footprint polygon."""
 
-    mass_kg: PosFloat
-    yaw_inertia_kgm2: PosFloat | None = None
-    footprint_m: list[Point] | None = Field(default=None, min_length=3)
+    mass_kg: Bounded(ge=0.1, le=10_000.0)
+    yaw_inertia_kgm2: Bounded(ge=1e-4, le=100_000.0) | None = None
+    footprint_m: list[Point] | None = Field(default=None, min_length=3, max_length=1000)
+
+
+MAX_ROLLER_ANGLE_DEG = 85.0
+MAX_CONDITION = 1e4   # of the Jacobian: beyond, a twist needs wheel speeds 10^4 x those of another
 
 
 class WheelConfig(_Model):
     """One roller-carrying wheel, in the body frame (REP-103)."""
 
     name: Annotated[str, Field(min_length=1)]
-    position_m: Point
-    rolling_direction_deg: float = 0.0
-    radius_m: PosFloat
+    position_m: tuple[Bounded(ge=-10.0, le=10.0), Bounded(ge=-10.0, le=10.0)]
+    rolling_direction_deg: Angle = 0.0
+    radius_m: Bounded(ge=0.005, le=2.0)
     roller_angle_deg: float = 0.0
     inverted: bool = False
     node_id: Annotated[int, Field(ge=1, le=127)]
@@ -109,8 +155,11 @@ class WheelConfig(_Model):
     @field_validator("roller_angle_deg")
     @classmethod
     def _roller_angle(cls, v: float) -> float:
-        if not abs(v) < 90.0:
-            raise ValueError(f"|roller angle| must be < 90 deg (90 is a plain wheel), got {v:g}")
+        # the wheel drives along its roller axis with 1 / cos(delta): near 90 deg (a plain wheel)
+        # that factor explodes and the Jacobian with it
+        if not abs(v) <= MAX_ROLLER_ANGLE_DEG:
+            raise ValueError(f"|roller angle| must be <= {MAX_ROLLER_ANGLE_DEG:g} deg (90 is a plain wheel, "
+                             f"which cannot drive along its roller axis), got {v:.10g}")
         return v
 
     @property
@@ -127,37 +176,37 @@ class WheelConfig(_Model):
 class ControllerConfig(_Model):
     """Motion controller: loop rate, limits, timeouts, what it publishes."""
 
-    loop_rate_hz: PosFloat = 1000.0
-    max_wheel_speed_rad_s: PosFloat = 25.0
-    max_linear_speed_m_s: PosFloat = 1.5
-    max_angular_speed_rad_s: PosFloat = 4.0
-    max_linear_accel_m_s2: PosFloat = 2.0
-    max_angular_accel_rad_s2: PosFloat = 8.0
-    stop_linear_decel_m_s2: PosFloat = 3.0
-    stop_angular_decel_rad_s2: PosFloat = 12.0
-    command_timeout_s: PosFloat = 0.25
-    feedback_timeout_s: PosFloat = 0.05
+    loop_rate_hz: Rate = 1000.0
+    max_wheel_speed_rad_s: Bounded(gt=0.0, le=1000.0) = 25.0
+    max_linear_speed_m_s: Bounded(gt=0.0, le=100.0) = 1.5
+    max_angular_speed_rad_s: Bounded(gt=0.0, le=100.0) = 4.0
+    max_linear_accel_m_s2: Bounded(ge=1e-3, le=1000.0) = 2.0
+    max_angular_accel_rad_s2: Bounded(ge=1e-3, le=10_000.0) = 8.0
+    stop_linear_decel_m_s2: Bounded(ge=1e-3, le=1000.0) = 3.0
+    stop_angular_decel_rad_s2: Bounded(ge=1e-3, le=10_000.0) = 12.0
+    command_timeout_s: Timeout = 0.25
+    feedback_timeout_s: Timeout = 0.05
     feedforward: bool = True
     auto_enable: bool = False
-    odometry_rate_hz: PosFloat = 100.0
-    state_rate_hz: PosFloat = 10.0
+    odometry_rate_hz: Rate = 100.0
+    state_rate_hz: Rate = 10.0
 
 
 class DriversConfig(_Model):
     """Motor drivers (one per wheel): velocity loop, watchdog, fault thresholds, transmit rates."""
 
-    loop_rate_hz: PosFloat = 1000.0
-    velocity_kp_nm_s_per_rad: NonNegFloat = 0.5
-    velocity_ki_nm_per_rad: NonNegFloat = 5.0
-    speed_filter_hz: PosFloat = 150.0
-    watchdog_timeout_s: PosFloat = 0.1
-    stop_ramp_rad_s2: PosFloat = 200.0
+    loop_rate_hz: Rate = 1000.0
+    velocity_kp_nm_s_per_rad: Bounded(ge=0.0, le=1000.0) = 0.5
+    velocity_ki_nm_per_rad: Bounded(ge=0.0, le=100_000.0) = 5.0
+    speed_filter_hz: Bounded(ge=0.1, le=100_000.0) = 150.0
+    watchdog_timeout_s: Timeout = 0.1
+    stop_ramp_rad_s2: Bounded(ge=0.1, le=1e6) = 200.0
     estop_mode: Literal["ramp", "coast"] = "ramp"
     max_speed_rad_s: PosFloat | None = None
-    overcurrent_time_s: PosFloat = 1.0
-    encoder_loss_time_s: PosFloat = 0.2
-    feedback_rate_hz: PosFloat = 500.0
-    heartbeat_rate_hz: PosFloat = 10.0
+    overcurrent_time_s: Timeout = 1.0
+    encoder_loss_time_s: Timeout = 0.2
+    feedback_rate_hz: Rate = 500.0
+    heartbeat_rate_hz: Rate = 10.0
     auto_enable: bool = False
 
 
@@ -167,7 +216,7 @@ class ProtocolConfig(_Model):
     """Wire-protocol choices (the frames themselves live in bus/holocart.dbc)."""
 
     setpoints: Literal["packed", "per_wheel"] = "packed"
-    command_rate_hz: PosFloat = 50.0
+    command_rate_hz: Rate = 50.0
 
 
 class BusConfig(_Model):
@@ -175,22 +224,62 @@ class BusConfig(_Model):
 
     interface: Annotated[str, Field(min_length=1)] = "virtual"
     channel: str = "holocart"
-    bitrate: Annotated[int, Field(gt=0)] = 1_000_000
+    bitrate: Bounded(ge=MIN_BITRATE, le=MAX_BITRATE, kind=int) = 1_000_000
     options: dict[str, Any] = Field(default_factory=dict)
     protocol: ProtocolConfig = ProtocolConfig()
+
+    @field_validator("options")
+    @classmethod
+    def _options(cls, v: dict[str, Any]) -> dict[str, Any]:
+        for key, val in v.items():
+            if not (isinstance(key, str) and key.isidentifier()):
+                raise _FieldError((key,), "must be a python-can keyword argument name")
+            if key in RESERVED_BUS_KWARGS:
+                raise _FieldError((key,), RESERVED_BUS_KWARGS[key])
+            bad = _non_finite(val)
+            if bad is not None:
+                raise _FieldError((key,) + bad[0], f"must be a finite number, got {bad[1]}")
+        return v
+
+
+MIN_BITRATE, MAX_BITRATE = 5_000, 10_000_000
+
+#: keyword arguments a bus spec or `bus.options` may not give, and why
+RESERVED_BUS_KWARGS = {
+    "interface": "is set by bus.interface (or the spec's INTERFACE)",
+    "channel": "is set by bus.channel (or the spec's :CHANNEL)",
+    "bitrate": "is set by bus.bitrate",
+    "clock": "cannot be set: the lockstep bus takes its clock from the command that runs it",
+    "ignore_config": "cannot be set: holocart resolves the bus settings itself",
+    "config_context": "cannot be set: holocart resolves the bus settings itself",
+}
+
+
+def _non_finite(value: Any, _depth: int = 0) -> tuple[tuple, float] | None:
+    """(path, value) of the first NaN or infinity inside plain data, or None."""
+    if isinstance(value, float):
+        return None if math.isfinite(value) else ((), value)
+    if _depth > MAX_DEPTH:
+        return None
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    for k, v in items:
+        bad = _non_finite(v, _depth + 1)
+        if bad is not None:
+            return (k,) + bad[0], bad[1]
+    return None
 
 
 # --- plant ---------------------------------------------------------------------------------------
 
 class CircleObstacle(_Model):
-    center_m: Point
-    radius_m: PosFloat
+    center_m: WorldPoint
+    radius_m: Bounded(gt=0.0, le=10_000.0)
 
 
 class Obstacle(_Model):
     """A static obstacle: a convex polygon or a circle (exactly one of the two)."""
 
-    polygon_m: list[Point] | None = Field(default=None, min_length=3)
+    polygon_m: list[WorldPoint] | None = Field(default=None, min_length=3, max_length=1000)
     circle: CircleObstacle | None = None
 
     @model_validator(mode="after")
@@ -200,32 +289,38 @@ class Obstacle(_Model):
         return self
 
 
+Friction = Bounded(ge=0.0, le=10.0)
+
+
 class FrictionPatch(_Model):
     """A region of the floor with its own friction (e.g. a low-μ patch for slip scenarios)."""
 
-    polygon_m: list[Point] = Field(min_length=3)
-    friction_mu: NonNegFloat
+    polygon_m: list[WorldPoint] = Field(min_length=3, max_length=1000)
+    friction_mu: Friction
 
 
 class ArenaConfig(_Model):
     """Walls around the origin (a size_m rectangle; omit for open floor), obstacles, patches."""
 
-    size_m: tuple[PosFloat, PosFloat] | None = (10.0, 10.0)
-    obstacles: list[Obstacle] = Field(default_factory=list)
-    patches: list[FrictionPatch] = Field(default_factory=list)
+    size_m: tuple[Bounded(ge=0.1, le=20_000.0), Bounded(ge=0.1, le=20_000.0)] | None = (10.0, 10.0)
+    obstacles: list[Obstacle] = Field(default_factory=list, max_length=1000)
+    patches: list[FrictionPatch] = Field(default_factory=list, max_length=1000)
+
+
+MIN_PLANT_STEP_S = 1e-5   # 100 000 steps per simulated second already
 
 
 class PlantConfig(_Model):
     """The simulated hardware: floor friction, losses, step size, arena, start pose."""
 
-    friction_mu: NonNegFloat = 0.8
-    rolling_resistance_m: NonNegFloat = 0.0005
-    bearing_friction_nm: NonNegFloat = 0.002
-    step_s: PosFloat = 0.0005
-    friction_iterations: Annotated[int, Field(ge=1)] = 4
+    friction_mu: Friction = 0.8
+    rolling_resistance_m: Bounded(ge=0.0, le=0.1) = 0.0005
+    bearing_friction_nm: Bounded(ge=0.0, le=100.0) = 0.002
+    step_s: Bounded(ge=MIN_PLANT_STEP_S, le=0.01) = 0.0005
+    friction_iterations: Bounded(ge=1, le=100, kind=int) = 4
     load_transfer: bool = False
-    encoder_noise_counts: NonNegFloat = 0.0
-    initial_pose: tuple[float, float, float] = Field(
+    encoder_noise_counts: Bounded(ge=0.0, le=1000.0) = 0.0
+    initial_pose: tuple[WorldLength, WorldLength, Angle] = Field(
         default=(0.0, 0.0, 0.0), description="start pose in the world: [x_m, y_m, heading_deg]")
     arena: ArenaConfig = ArenaConfig()
 
@@ -248,6 +343,32 @@ class RobotConfig(_Model):
     @model_validator(mode="after")
     def _geometry(self) -> "RobotConfig":
         check_geometry(self.wheels)
+        return self
+
+    @model_validator(mode="after")
+    def _plant_step(self) -> "RobotConfig":
+        # the drivers sample the plant once per period: a longer step holds the wheel speeds
+        # still over several driver ticks and the velocity loops go unstable
+        step = self.plant.step_s
+        period = 1.0 / self.drivers.loop_rate_hz
+        if step > period * (1 + 1e-9):
+            raise _FieldError(("plant", "step_s"),
+                              f"must be <= the driver period {period * 1e3:g} ms (drivers.loop_rate_hz "
+                              f"{self.drivers.loop_rate_hz:g}), got {step:g}")
+        # A wheel that slips is braked by its motor's back-EMF, b = eta (Kt G)^2 / R, integrated
+        # explicitly per plant step: stable only while b * step < 2 J (J: wheel + reflected rotor).
+        for i, w in enumerate(self.wheels):
+            m = self.wheel_motor(i)
+            j = m.inertia_at_wheel_kgm2
+            where = ("wheels", i, "motor") if w.motor.model_dump(exclude_none=True) else ("motor",)
+            if j <= 0.0:
+                raise _FieldError(where, f"wheel {w.name} has no inertia (wheel_inertia_kgm2 and "
+                                         "rotor_inertia_kgm2 both 0): a massless wheel cannot be simulated")
+            b = m.gear_efficiency * (m.torque_constant_nm_per_a * m.gear_ratio) ** 2 / m.resistance_ohm
+            if b * step > 2.0 * j:
+                raise _FieldError(("plant", "step_s"),
+                                  f"must be <= {2 * j / b:.3g} s for wheel {w.name}'s motor (twice its time "
+                                  f"constant J·R/(η·(Kt·G)²); longer steps make the plant diverge), got {step:g}")
         return self
 
     # Derived values, computed on demand (configs are frozen, so callers may cache them).
@@ -278,12 +399,8 @@ class RobotConfig(_Model):
         return Kinematics(self.geometry())
 
 
-class _GeometryError(ValueError):
+class _GeometryError(_FieldError):
     """A geometry rule failed; `loc` points at the offending field."""
-
-    def __init__(self, loc: tuple, msg: str):
-        super().__init__(msg)
-        self.loc = loc
 
 
 def check_geometry(wheels: list[WheelConfig]) -> None:
@@ -322,38 +439,203 @@ def check_geometry(wheels: list[WheelConfig]) -> None:
         raise _GeometryError(("wheels",), "contact points are collinear: the robot cannot be steered in yaw")
     from firmware.kinematics import Kinematics, WheelGeometry
 
-    kin = Kinematics([WheelGeometry(x_m=w.position_m[0], y_m=w.position_m[1], beta_rad=w.beta_rad,
-                                    delta_rad=w.delta_rad, radius_m=w.radius_m) for w in wheels])
+    try:
+        kin = Kinematics([WheelGeometry(x_m=w.position_m[0], y_m=w.position_m[1], beta_rad=w.beta_rad,
+                                        delta_rad=w.delta_rad, radius_m=w.radius_m) for w in wheels])
+    except ValueError as exc:  # the field bounds keep this out of reach; never a traceback
+        raise _GeometryError(("wheels",), str(exc)) from None
     if kin.rank < 3:
         raise _GeometryError(("wheels",), f"Jacobian rank is {kin.rank} < 3: some body twist cannot be "
                                           "produced by any wheel speeds")
+    if not kin.condition <= MAX_CONDITION:
+        raise _GeometryError(("wheels",), f"Jacobian condition number {kin.condition:.3g} > {MAX_CONDITION:g}: "
+                                          "the layout is nearly degenerate (some twist needs huge wheel speeds)")
 
 
 # --- loading and error messages ------------------------------------------------------------------
 
-def _line_map(text: str) -> dict[tuple, int]:
-    """YAML path → 1-based line, for keys and sequence items, from the composed node tree."""
-    lines: dict[tuple, int] = {}
-    try:
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
-    except yaml.YAMLError:
-        return lines
+MAX_FILE_BYTES = 1 << 20   # a robot config is a few kB; an arena with many obstacles some 100 kB
+MAX_DEPTH = 32             # nested collections (a config needs 6)
+MAX_NODES = 100_000        # nodes once every alias is expanded (a config has a few hundred)
 
-    def walk(node, path):
+_BOMS = ((codecs.BOM_UTF32_LE, "utf-32"), (codecs.BOM_UTF32_BE, "utf-32"), (codecs.BOM_UTF8, "utf-8-sig"),
+         (codecs.BOM_UTF16_LE, "utf-16"), (codecs.BOM_UTF16_BE, "utf-16"))
+
+
+def _encoding(raw: bytes) -> str:
+    """The encoding YAML 1.2 (section 5.2) detects: a byte-order mark, else the pattern of zero
+    bytes around the first character (a YAML file starts with an ASCII character), else UTF-8."""
+    bom = next((e for b, e in _BOMS if raw.startswith(b)), None)
+    if bom:
+        return bom
+    head = raw[:4]
+    if len(head) == 4 and head[:3] == b"\0\0\0" and head[3]:
+        return "utf-32-be"
+    if len(head) == 4 and head[0] and head[1:] == b"\0\0\0":
+        return "utf-32-le"
+    if len(head) >= 2 and not head[0] and head[1]:
+        return "utf-16-be"
+    if len(head) >= 2 and head[0] and not head[1]:
+        return "utf-16-le"
+    return "utf-8"
+
+
+def _decode(raw: bytes, source: str) -> str:
+    """The text of a file: UTF-8, or UTF-16/32 (with a byte-order mark or detected as YAML does)."""
+    enc = _encoding(raw)
+    try:
+        return raw.decode(enc)
+    except UnicodeDecodeError as exc:
+        before = raw[:exc.start].decode(enc, errors="replace")
+        line = before.count("\n") + 1
+        col = len(before) - (before.rfind("\n") + 1) + 1
+        if enc == "utf-8":
+            raise ConfigError(f"{source}:{line}: not UTF-8 text: byte 0x{raw[exc.start]:02x} at column {col} "
+                              "(save the file as UTF-8)") from None
+        raise ConfigError(f"{source}:{line}: not {enc.upper()} text (as its first bytes say): "
+                          f"{exc.reason} at column {col}") from None
+
+
+def _yaml_error(exc: yaml.YAMLError, source: str, text: str) -> ConfigError:
+    """One line for a YAML error: where (the problem's line) and what."""
+    if isinstance(exc, yaml.reader.ReaderError):
+        pos = exc.position if isinstance(exc.position, int) else 0
+        line = text.count("\n", 0, pos) + 1
+        what = f"character U+{exc.character:04X}" if isinstance(exc.character, int) else "a character"
+        hint = " (a binary file?)" if exc.character == 0 else ""
+        return ConfigError(f"{source}:{line}: invalid YAML: {what} is not allowed in a YAML file{hint}")
+    mark = getattr(exc, "problem_mark", None) or getattr(exc, "context_mark", None)
+    problem = getattr(exc, "problem", None) or str(exc).strip().splitlines()[0]
+    context = getattr(exc, "context", None)
+    if context and problem.startswith("but "):  # "expected a single document ..., but found another"
+        problem = f"{context}, {problem}"
+    where = f"{source}:{mark.line + 1}" if mark else source
+    return ConfigError(f"{where}: invalid YAML: {problem}")
+
+
+def _event_loader():
+    return getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml's parser: ~20x faster here
+
+
+def _check_structure(text: str, source: str) -> None:
+    """Refuse nesting deeper than MAX_DEPTH and aliases expanding past MAX_NODES (alias bombs).
+
+    Works on the parser's event stream, which builds no tree and never recurses: each anchor's
+    expanded size and height are known when its node ends, so an alias costs O(1) and the loader
+    refuses at the first event past a bound, before anything is expanded. libyaml's parser does
+    the scan when it is there (fast); anything it rejects is scanned again by PyYAML's own, so
+    the message is the same either way.
+    """
+    loader = _event_loader()
+    try:
+        _scan(text, source, loader)
+    except yaml.YAMLError as exc:
+        if loader is yaml.SafeLoader:
+            raise _yaml_error(exc, source, text) from None
+        try:
+            _scan(text, source, yaml.SafeLoader)
+        except yaml.YAMLError as exc2:
+            raise _yaml_error(exc2, source, text) from None
+        raise _yaml_error(exc, source, text) from None
+
+
+def _scan(text: str, source: str, loader) -> None:
+    anchors: dict[str, tuple[int, int]] = {}   # anchor -> (expanded nodes, collection height)
+    stack: list[list] = []                      # open collections: [anchor, nodes, height]
+    total = 0
+
+    def where(ev) -> str:
+        return f"{source}:{ev.start_mark.line + 1}" if ev.start_mark else source
+
+    for ev in yaml.parse(text, Loader=loader):
+        if isinstance(ev, (yaml.SequenceStartEvent, yaml.MappingStartEvent)):
+            stack.append([ev.anchor, 1, 1])
+            total += 1
+            if len(stack) > MAX_DEPTH:
+                raise ConfigError(f"{where(ev)}: nested more than {MAX_DEPTH} levels deep")
+            continue
+        if isinstance(ev, (yaml.SequenceEndEvent, yaml.MappingEndEvent)):
+            anchor, n, h = stack.pop()
+            if anchor is not None:
+                anchors[anchor] = (n, h)
+            if stack:
+                stack[-1][1] += n
+                stack[-1][2] = max(stack[-1][2], h + 1)
+            continue
+        if isinstance(ev, yaml.ScalarEvent):
+            n, h = 1, 0
+            if ev.anchor is not None:
+                anchors[ev.anchor] = (1, 0)
+        elif isinstance(ev, yaml.AliasEvent):
+            if ev.anchor not in anchors:
+                if any(f[0] == ev.anchor for f in stack):
+                    raise ConfigError(f"{where(ev)}: alias *{ev.anchor} is inside the node it names "
+                                      "(a recursive structure)")
+                continue  # undefined: the composer reports it
+            n, h = anchors[ev.anchor]
+            if len(stack) + h > MAX_DEPTH:
+                raise ConfigError(f"{where(ev)}: alias *{ev.anchor} nests the file more than {MAX_DEPTH} "
+                                  "levels deep")
+        else:
+            continue
+        total += n
+        if stack:
+            stack[-1][1] += n
+            stack[-1][2] = max(stack[-1][2], h + 1)
+        if total > MAX_NODES:
+            raise ConfigError(f"{where(ev)}: the file expands to more than {MAX_NODES} values "
+                              "(aliases repeated over and over?)")
+
+
+def _compose(text: str, source: str) -> tuple[Any, Any]:
+    """(data, root node) of one YAML document, after _check_structure bounded it."""
+    _check_structure(text, source)
+    loader = yaml.SafeLoader(text)
+    try:
+        node = loader.get_single_node()
+        data = loader.construct_document(node) if node is not None else None
+    except yaml.YAMLError as exc:
+        raise _yaml_error(exc, source, text) from None
+    finally:
+        loader.dispose()
+    return data, node
+
+
+def _lines_of(root) -> dict[tuple, int]:
+    """YAML path -> 1-based line, for keys and sequence items. A node reached again through an
+    alias is not walked again: the map grows with the file, not with what aliases expand to."""
+    lines: dict[tuple, int] = {}
+    seen: set[int] = set()
+    todo = [(root, ())] if root is not None else []
+    while todo:
+        node, path = todo.pop()
         lines.setdefault(path, node.start_mark.line + 1)
+        if id(node) in seen:
+            continue
+        seen.add(id(node))
         if isinstance(node, yaml.MappingNode):
             for k, v in node.value:
-                key = k.value
-                lines[path + (key,)] = k.start_mark.line + 1
-                walk(v, path + (key,))
+                key = k.value if isinstance(k, yaml.ScalarNode) else None
+                if key is None:
+                    continue
+                lines.setdefault(path + (key,), k.start_mark.line + 1)
+                todo.append((v, path + (key,)))
         elif isinstance(node, yaml.SequenceNode):
             for i, v in enumerate(node.value):
-                lines[path + (i,)] = v.start_mark.line + 1
-                walk(v, path + (i,))
-
-    if root is not None:
-        walk(root, ())
+                lines.setdefault(path + (i,), v.start_mark.line + 1)
+                todo.append((v, path + (i,)))
     return lines
+
+
+@functools.lru_cache(maxsize=8)
+def _line_map(text: str) -> dict[tuple, int]:
+    """YAML path -> 1-based line, for keys and sequence items (read only: it is cached)."""
+    try:
+        _check_structure(text, "")
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+    except (yaml.YAMLError, ConfigError):
+        return {}
+    return _lines_of(root)
 
 
 def format_loc(loc: tuple) -> str:
@@ -387,6 +669,7 @@ _MESSAGES = {
     "too_long": lambda e: f"takes at most {e['ctx'].get('max_length')} items",
     "literal_error": lambda e: f"must be one of {e['ctx']['expected']}",
     "string_too_short": lambda e: "must not be empty",
+    "finite_number": lambda e: "must be a finite number",
 }
 
 
@@ -432,18 +715,27 @@ def _describe(model: type[BaseModel], err: dict) -> str:
         return msg
     text = _MESSAGES.get(kind, lambda e: e["msg"][0].lower() + e["msg"][1:])(err)
     if kind != "missing" and "input" in err and not isinstance(err["input"], (dict, list)):
-        text += f", got {err['input']!r}" if isinstance(err["input"], str) else f", got {err['input']}"
+        got = repr(err["input"]) if isinstance(err["input"], str) else str(err["input"])
+        text += f", got {got if len(got) <= 60 else got[:57] + '...'}"
     return text
 
 
+_UNION_TAGS = {"int", "str", "float", "bool"}
+
+
 def _clean_loc(loc: tuple) -> tuple:
-    """Drop pydantic's union/tagged branch names (e.g. 'tuple[float, float]') from a location."""
-    return tuple(p for p in loc if isinstance(p, int) or not any(c in p for c in "[]|,"))
+    """Drop pydantic's union/tagged branch names (e.g. 'tuple[float, float]', 'int') from a location."""
+    return tuple(p for p in loc if isinstance(p, int)
+                 or not (any(c in p for c in "[]|,") or p in _UNION_TAGS))
 
 
-def validate(model: type[BaseModel], data: Any, source: str, text: str = "") -> Any:
-    """Validate `data` against `model`, raising ConfigError with 'source:line: path: message'."""
-    lines = _line_map(text) if text else {}
+def validate(model: type[BaseModel], data: Any, source: str, text: str = "",
+             overrides: dict[tuple, str] | None = None) -> Any:
+    """Validate `data` against `model`, raising ConfigError with 'source:line: path: message'.
+
+    `overrides` maps the paths that --set changed to their --set text: an error in one of them
+    names the --set instead of the file line that no longer holds the value.
+    """
     try:
         return model.model_validate(data)
     except ValidationError as exc:
@@ -452,37 +744,110 @@ def validate(model: type[BaseModel], data: Any, source: str, text: str = "") -> 
         err = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
         loc = _clean_loc(tuple(err["loc"]))
         cause = err.get("ctx", {}).get("error")
-        if isinstance(cause, _GeometryError):
-            loc = loc + cause.loc[len(loc):] if loc else cause.loc
+        if isinstance(cause, _FieldError):
+            loc = loc + tuple(cause.loc)
             msg = str(cause)
         else:
             msg = _describe(model, {**err, "loc": loc})
-        line = None
-        for k in range(len(loc), -1, -1):
-            if loc[:k] in lines:
-                line = lines[loc[:k]]
-                break
-        where = f"{source}:{line}" if line else source
-        raise ConfigError(f"{where}: {format_loc(loc)}: {msg}") from None
+        raise ConfigError(f"{where_is(loc, source, text, overrides)}: {format_loc(loc)}: {msg}") from None
+
+
+def where_is(loc: tuple, source: str, text: str = "", overrides: dict[tuple, str] | None = None) -> str:
+    """'file:line' of the field at loc (or its nearest enclosing key), or 'file: --set ...'."""
+    lines = _line_map(text) if text else {}
+    for path, item in (overrides or {}).items():
+        # the field was set there, or the --set made the key that is wrong (the file has no such key)
+        if loc[:len(path)] == path or (path[:len(loc)] == loc and loc and loc not in lines):
+            return f"{source}: --set {item}"
+    line = next((lines[loc[:k]] for k in range(len(loc), -1, -1) if loc[:k] in lines), None)
+    where = f"{source}:{line}" if line else source
+    changed = next((item for path, item in (overrides or {}).items() if path[:len(loc)] == loc), None)
+    return where + (f" (after --set {changed})" if changed else "")
 
 
 def read_yaml(path: str | Path) -> tuple[Any, str]:
-    """Read and parse a YAML file safely; ConfigError names the file and line on failure."""
-    p = Path(path)
+    """Read and parse a YAML file safely; ConfigError names the file and line on failure.
+
+    Refused, each in one line: unreadable files, more than MAX_FILE_BYTES, text that is not
+    UTF-8 (or UTF-16/32 with a byte-order mark), invalid YAML, nesting deeper than MAX_DEPTH,
+    aliases expanding past MAX_NODES, and anything but a mapping at the top.
+    """
     try:
-        text = p.read_text(encoding="utf-8")
+        with open(path, "rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        where = f"{path}:{mark.line + 1}" if mark else str(path)
-        raise ConfigError(f"{where}: invalid YAML: {problem}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ConfigError(f"{path}: larger than {MAX_FILE_BYTES // 1024} KiB, too big for a holocart file")
+    text = _decode(raw, str(path))
+    data, _ = _compose(text, str(path))
+    if data is None:
+        raise ConfigError(f"{path}: the file is empty: it must hold a mapping of sections")
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: the file must hold a mapping of sections, got {type(data).__name__}")
     return data, text
+
+
+def _unshare(value: Any) -> Any:
+    """A copy of plain YAML data in which no dict or list is shared (aliases make shared ones):
+    an override then changes the one place it names. Bounded by _check_structure."""
+    if isinstance(value, dict):
+        return {k: _unshare(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_unshare(v) for v in value]
+    return value
+
+
+MAX_SET_DEPTH = 16
+
+
+def parse_overrides(data: dict, overrides: list[str] | tuple[str, ...], source: str
+                    ) -> tuple[dict, dict[tuple, str]]:
+    """Apply `section.field=value` overrides (values parsed as YAML) to a loaded mapping.
+
+    Returns the new data and {path: the --set text} of what changed (for error messages).
+    Each malformed override is a one-line ConfigError naming it.
+    """
+    data = _unshare(data)
+    changed: dict[tuple, str] = {}
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"{source}: --set {item}: expected PATH=VALUE, e.g. controller.loop_rate_hz=100")
+        parts = [p.strip() for p in key.strip().split(".")]
+        if any(not p for p in parts):
+            raise ConfigError(f"{source}: --set {item}: empty name in the path (use section.field, or "
+                              "wheels.0.field)")
+        if len(parts) > MAX_SET_DEPTH:
+            raise ConfigError(f"{source}: --set {item}: path deeper than {MAX_SET_DEPTH} names")
+        try:
+            value, _ = _compose(raw, "")
+        except ConfigError as exc:
+            reason = str(exc).split(": ", 1)[-1].removeprefix("invalid YAML: ")
+            raise ConfigError(f"{source}: --set {item}: the value is not valid YAML: {reason}") from None
+        node: Any = data
+        path: list = []
+        for depth, part in enumerate(parts):
+            here = ".".join(parts[:depth]) or source
+            last = depth == len(parts) - 1
+            if isinstance(node, list):
+                if not (part.isdigit() and int(part) < len(node)):
+                    items = f"0..{len(node) - 1}" if node else "none"
+                    raise ConfigError(f"{source}: --set {item}: {here} is a list: no item {part!r} (items: {items})")
+                index: Any = int(part)
+            elif isinstance(node, dict):
+                index = part
+            else:
+                raise ConfigError(f"{source}: --set {item}: {here} is a value ({node!r}), not a section")
+            path.append(index)
+            if last:
+                node[index] = value
+            else:
+                if isinstance(node, dict) and index not in node:
+                    node[index] = {}
+                node = node[index]
+        changed[tuple(path)] = item
+    return data, changed
 
 
 def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...], source: str) -> dict:
@@ -491,30 +856,7 @@ def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...], source: 
     Wheel fields are addressed by index: `wheels.0.radius_m=0.06`. The result is validated like
     the file itself, so a bad override fails with the same one-line error.
     """
-    for item in overrides:
-        key, sep, raw = item.partition("=")
-        if not sep or not key.strip():
-            raise ConfigError(f"--set {item}: expected PATH=VALUE, e.g. controller.loop_rate_hz=100")
-        try:
-            value = yaml.safe_load(raw)
-        except yaml.YAMLError:
-            raise ConfigError(f"--set {item}: the value is not valid YAML") from None
-        node: Any = data
-        parts = key.strip().split(".")
-        for depth, part in enumerate(parts[:-1]):
-            nxt = node[int(part)] if isinstance(node, list) and part.isdigit() and int(part) < len(node) \
-                else node.setdefault(part, {}) if isinstance(node, dict) else None
-            if not isinstance(nxt, (dict, list)):
-                raise ConfigError(f"--set {item}: {'.'.join(parts[:depth + 1])} is not a section of {source}")
-            node = nxt
-        last = parts[-1]
-        if isinstance(node, list):
-            if not (last.isdigit() and int(last) < len(node)):
-                raise ConfigError(f"--set {item}: no item {last} in {'.'.join(parts[:-1])}")
-            node[int(last)] = value
-        else:
-            node[last] = value
-    return data
+    return parse_overrides(data, overrides, source)[0]
 
 
 def load_robot(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> RobotConfig:
@@ -523,9 +865,10 @@ def load_robot(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
     `overrides` are `section.field=value` strings applied before validation (the CLI's --set).
     """
     data, text = read_yaml(path)
+    changed: dict[tuple, str] = {}
     if overrides:
-        data = apply_overrides(data, overrides, str(path))
-    cfg = validate(RobotConfig, data, str(path), text)
+        data, changed = parse_overrides(data, overrides, str(path))
+    cfg = validate(RobotConfig, data, str(path), text, changed)
     _check_budget(cfg, str(path), text)
     return cfg
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 import can
@@ -34,40 +35,74 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"holocart: error: {message}\n")
 
 
+DESCRIPTION = """\
+An emulator of the CAN firmware of holonomic (omni/Mecanum) robots: a motion controller, one
+motor driver per wheel and a physical plant, on python-can buses (lockstep, virtual, SocketCAN).
+"""
+
+EPILOG = """\
+`holocart COMMAND --help` shows a command's options. Exit codes: 0 done (every expectation
+passed), 1 an expectation failed, 2 bad input (one line on stderr: file:line: field: reason)."""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="holocart", description=__doc__)
+    parser = _Parser(prog="holocart", description=DESCRIPTION, epilog=EPILOG,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    sub.required = True
     for name, (target, help_text) in COMMANDS.items():
         module, _, attr = target.partition(":")
         mod = importlib.import_module(module)
         if attr:
             mod = getattr(mod, attr)
-        p = sub.add_parser(name, help=help_text, description=(mod.__doc__ or help_text).strip())
+        # docstrings are written as plain, wrapped text: shown as they are
+        p = sub.add_parser(name, help=help_text, description=(mod.__doc__ or help_text).strip(),
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
     return parser
 
 
+def _silence_stdout() -> None:
+    """After EPIPE on stdout: point it at /dev/null so the interpreter's final flush is quiet."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):  # not a real file (e.g. captured in a test)
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:  # bare `holocart`: the usage and the list of commands
+        parser.print_help(sys.stderr)
+        return 2
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
-        return int(args._run(args) or 0)
+        code = int(args._run(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit
+        return code
+    except BrokenPipeError:  # `holocart dbc | head`: the reader has all it wanted (before OSError)
+        _silence_stdout()
+        return 0
     except (ConfigError, BusError) as exc:
         print(f"holocart: {exc}", file=sys.stderr)
         return 2
     except (can.CanError, OSError) as exc:  # an interface that cannot be opened or used
-        print(f"holocart: bus error: {exc}", file=sys.stderr)
+        print(f"holocart: bus error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("holocart: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:
-        return 0
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -87,7 +87,8 @@ def format_report(r: dict, budget_text: str) -> str:
               f"{r['worst_direction']['speed_m_s']:.3f} m/s; best {r['best_direction']['angle_deg']:+.1f}° at "
               f"{r['best_direction']['speed_m_s']:.3f} m/s", "", budget_text]
     for w in r["warnings"]:
-        lines.append(f"warning: {w}")
+        if f"warning: {w}" not in budget_text:  # the budget table prints its own
+            lines.append(f"warning: {w}")
     return "\n".join(lines)
 
 

@@ -6,6 +6,11 @@
 - `holocart twist VX VY WZ --bus ...`: a twist stream at the command rate (ENABLE first);
 - `holocart estop --bus ...`, `holocart reset --bus ...`.
 Each runs until Ctrl-C / SIGTERM or --duration.
+
+Without --bus they use python-can's own configuration (CAN_INTERFACE / CAN_CHANNEL /
+CAN_BITRATE, ~/.canrc) when it names an interface, else the robot config's bus section: the
+machine's adapter is set up once for every python-can program, the robot file travels between
+machines (bus.factory.resolve_bus).
 """
 
 from __future__ import annotations
@@ -22,9 +27,13 @@ from firmware.realtime import policy
 from sim import rt_args
 
 
+BUS_HELP = ("bus spec, e.g. socketcan:vcan0 (default: python-can's configuration, CAN_INTERFACE / "
+            "~/.canrc, if it names an interface, else the config's bus section)")
+
+
 def _config_args(p) -> None:
     p.add_argument("config", help="robot YAML file")
-    p.add_argument("--bus", help="bus spec overriding the config, e.g. socketcan:vcan0")
+    p.add_argument("--bus", help=BUS_HELP)
     p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
                    help="override a config field, e.g. --set controller.loop_rate_hz=100 (repeatable)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until Ctrl-C)")
@@ -52,11 +61,36 @@ def _quiet_python_can(args):
         lg.setLevel(old)
 
 
-def _open(cfg, args):
-    from bus.factory import open_bus
+def _choose(bus_cfg, args, name: str):
+    """The bus this command opens (--bus > python-can config > robot config), refused in one line
+    if it cannot reach another process: the lockstep bus lives on a simulated clock inside one
+    process. python-can's virtual bus is allowed (tests, demos) with a one-line note."""
+    from bus.factory import resolve_bus
+
+    choice = resolve_bus(bus_cfg, args.bus, python_can=True)
+    if choice.interface == "lockstep":
+        raise ConfigError(f"{choice.source}: the lockstep bus runs on a simulated clock inside one process; "
+                          f"`holocart {name}` needs a bus other programs share (e.g. --bus socketcan:vcan0), "
+                          "or use `holocart run`")
+    return choice
+
+
+def _note_in_process(choice, name: str) -> None:
+    if choice.in_process:
+        print(f"holocart {name}: note: {choice.describe()} is python-can's in-process virtual bus: it reaches "
+              "no other process (use e.g. --bus socketcan:vcan0 to talk to other programs)",
+              file=sys.stderr, flush=True)
+
+
+def _open(choice, args):
+    from bus.factory import open_choice
 
     with _quiet_python_can(args):
-        return open_bus(cfg.bus, spec=args.bus)
+        return open_choice(choice)
+
+
+def _origin(choice) -> str:
+    return " (from python-can's configuration)" if choice.source == "python-can config" else ""
 
 
 def _accept_only_own_frames(bus, node) -> None:
@@ -79,12 +113,15 @@ def _accept_only_own_frames(bus, node) -> None:
         bus.set_filters(node.acceptance_filters())
 
 
+def _check_duration(args) -> None:
+    rt_args.check_seconds(args.duration, "--duration")
+
+
 def _run_realtime(build, clock, args, report, name: str) -> int:
     """Under the host's real-time policy, build the scheduler (`build()`) and run it until
     SIGINT/SIGTERM or --duration; print stats if asked. The clock restarts at 0 first: setup
     (opening buses, freezing the GC) is not run time."""
-    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
-        raise ConfigError(f"--duration: must be > 0, got {args.duration}")
+    _check_duration(args)
     with policy(rt_args.options(args)) as granted:
         for w in granted.warnings:
             print(f"holocart {name}: warning: {w}", file=sys.stderr, flush=True)
@@ -128,7 +165,9 @@ class controller:
 
         cfg = load_robot(args.config, args.set)
         clock = _clock(args)  # bad options fail before the bus is opened
-        bus = _open(cfg, args)
+        choice = _choose(cfg.bus, args, "controller")
+        _check_duration(args)
+        bus = _open(choice, args)
         try:
             node = MotionController(cfg, bus)
 
@@ -137,7 +176,8 @@ class controller:
                 sched.add_node(node, 1.0 / cfg.controller.loop_rate_hz)
                 return sched
             print(f"holocart controller: {cfg.name} at {cfg.controller.loop_rate_hz:g} Hz on "
-                  f"{bus.channel_info}; Ctrl-C stops", file=sys.stderr, flush=True)
+                  f"{bus.channel_info}{_origin(choice)}; Ctrl-C stops", file=sys.stderr, flush=True)
+            _note_in_process(choice, "controller")
             return _run_realtime(build, clock, args, lambda: {"controller": node.counters()}, "controller")
         finally:
             bus.shutdown()
@@ -158,12 +198,14 @@ class drivers:
 
         cfg = load_robot(args.config, args.set)
         clock = _clock(args)  # bad options fail before the buses are opened
+        choice = _choose(cfg.bus, args, "drivers")
+        _check_duration(args)
         plant = Plant(cfg)
         buses = []
         try:
             nodes = []
             for i in range(len(cfg.wheels)):  # one transceiver per driver, as separate boards
-                buses.append(_open(cfg, args))
+                buses.append(_open(choice, args))
                 nodes.append(MotorDriver(cfg, i, buses[-1], plant.ports[i]))
                 _accept_only_own_frames(buses[-1], nodes[-1])
 
@@ -177,7 +219,8 @@ class drivers:
                 return sched
             print(f"holocart drivers: {cfg.name}, {len(nodes)} drivers (node ids "
                   f"{', '.join(str(d.node_id) for d in nodes)}) at {cfg.drivers.loop_rate_hz:g} Hz on "
-                  f"{buses[0].channel_info}; Ctrl-C stops", file=sys.stderr, flush=True)
+                  f"{buses[0].channel_info}{_origin(choice)}; Ctrl-C stops", file=sys.stderr, flush=True)
+            _note_in_process(choice, "drivers")
 
             def report():
                 t = plant.truth()
@@ -191,23 +234,42 @@ class drivers:
 
 # --- host-side tools -------------------------------------------------------------------------------
 
-def _host_bus(args):
-    from bus.factory import open_bus
+def _host_choice(args, name: str):
+    """(bus choice, default command rate) of a host command: --bus > python-can config > --config's
+    bus section. Nothing is opened yet."""
     from firmware.config import BusConfig
 
+    cfg_bus, rate = BusConfig(), BusConfig().protocol.command_rate_hz
     if args.config:
         cfg = load_robot(args.config)
-        with _quiet_python_can(args):
-            return open_bus(cfg.bus, spec=args.bus), cfg.bus.protocol.command_rate_hz
-    if not args.bus:
-        raise ConfigError("give --bus SPEC (e.g. socketcan:vcan0) or --config CONFIG")
-    with _quiet_python_can(args):
-        return open_bus(BusConfig(), spec=args.bus), 50.0
+        cfg_bus, rate = cfg.bus, cfg.bus.protocol.command_rate_hz
+    if not args.bus and not args.config:
+        from bus.factory import python_can_config
+
+        if not python_can_config():
+            raise ConfigError("no bus: give --bus SPEC (e.g. socketcan:vcan0) or --config CONFIG, or name one "
+                              "in python-can's configuration (CAN_INTERFACE and CAN_CHANNEL, or ~/.canrc)")
+    return _choose(cfg_bus, args, name), rate
+
+
+def _open_host(choice, args, name: str):
+    bus = _open(choice, args)
+    _note_in_process(choice, name)
+    return bus
 
 
 def _host_args(p) -> None:
-    p.add_argument("--bus", help="bus spec, e.g. socketcan:vcan0 (default: the config's bus)")
+    p.add_argument("--bus", help=BUS_HELP.replace("the config's", "--config's"))
     p.add_argument("--config", help="robot YAML whose bus section (and command rate) to use")
+
+
+def max_twist_rate(bitrate: int) -> float:
+    """TwistCommand frames per second the bus can carry at all (every frame at its worst-case
+    stuffed length, bus.bits), at `bitrate` bit/s."""
+    from bus.bits import stuffed_bounds
+    from bus.codec import protocol
+
+    return bitrate / stuffed_bounds(protocol()["TwistCommand"].length)[1]
 
 
 class twist:
@@ -220,7 +282,8 @@ class twist:
         p.add_argument("wz", type=float, help="rad/s, counter-clockwise")
         p.add_argument("--for", dest="for_s", type=float, default=1.0, help="seconds to stream (default 1)")
         p.add_argument("--field", action="store_true", help="field-centric (world frame) twist")
-        p.add_argument("--rate", type=float, help="frames per second (default: the config's command rate, or 50)")
+        p.add_argument("--rate", type=float, help="frames per second, at most what the bus carries at its "
+                                                  "bitrate (default: the config's command rate, or 50)")
         p.add_argument("--no-enable", action="store_true", help="do not send ControllerCommand ENABLE first")
         _host_args(p)
 
@@ -229,15 +292,19 @@ class twist:
         from firmware.clock import RealClock
         from sim.host import TwistSender
 
-        for name in ("vx", "vy", "wz", "for_s"):
+        for name in ("vx", "vy", "wz"):
             if not math.isfinite(getattr(args, name)):
                 raise ConfigError(f"{name}: must be a finite number, got {getattr(args, name)}")
-        if args.for_s <= 0:
-            raise ConfigError(f"--for: must be > 0, got {args.for_s}")
-        bus, rate = _host_bus(args)
-        rate = args.rate or rate
-        if not rate > 0:
-            raise ConfigError(f"--rate: must be > 0, got {rate}")
+        rt_args.check_seconds(args.for_s, "--for")
+        choice, rate = _host_choice(args, "twist")
+        bitrate = choice.bitrate or 1_000_000
+        top = max_twist_rate(bitrate)
+        if args.rate is not None:
+            if not (args.rate > 0 and args.rate <= top):
+                raise ConfigError(f"--rate: must be > 0 and at most {top:.0f} frames/s (what "
+                                  f"{bitrate} bit/s carries), got {args.rate:g}")
+            rate = args.rate
+        bus = _open_host(choice, args, "twist")
         try:
             s = TwistSender(bus)
             clock = RealClock(spin_s=0.0)
@@ -279,7 +346,8 @@ class estop:
     def run(args) -> int:
         from sim.host import TwistSender
 
-        bus, _ = _host_bus(args)
+        choice, _ = _host_choice(args, "estop")
+        bus = _open_host(choice, args, "estop")
         try:
             s = TwistSender(bus)
             s.estop()
@@ -300,7 +368,8 @@ class reset:
     def run(args) -> int:
         from sim.host import TwistSender
 
-        bus, _ = _host_bus(args)
+        choice, _ = _host_choice(args, "reset")
+        bus = _open_host(choice, args, "reset")
         try:
             s = TwistSender(bus)
             s.command("RESET")

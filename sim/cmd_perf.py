@@ -15,7 +15,7 @@
   (measured in the README against sleep-and-spin and SCHED_FIFO).
   A shared or virtual machine stalls in bursts, so the three run in --rt-rounds interleaved
   rounds; each figure is the median round, and every round's misses are listed.
-Goals (issue 6): lockstep >= 50x real time; real time <= 0.1 % missed deadlines, p99 <= 50 us.
+Goals: lockstep >= 50x real time; real time <= 0.1 % missed deadlines, p99 <= 50 us.
 """
 
 from __future__ import annotations
@@ -159,6 +159,10 @@ def measure(args) -> dict:
     rt, spin = _rt_options(args), rt_args.spin_s(args)  # bad options fail before measuring
     if args.rt_rounds < 1:
         raise ConfigError(f"--rt-rounds: must be >= 1, got {args.rt_rounds}")
+    if args.repeat < 1:
+        raise ConfigError(f"--repeat: must be >= 1, got {args.repeat}")
+    rt_args.check_seconds(args.sim_seconds, "--sim-seconds", most=3600.0)
+    rt_args.check_seconds(args.rt_seconds, "--rt-seconds", zero=True, most=3600.0)
     res = {"machine": machine(), "config": cfg.name}
     res["lockstep"] = lockstep(cfg, args.sim_seconds, max(1, args.repeat))
     rows = codec_bench()

@@ -2,18 +2,23 @@
 
 Lockstep by default (simulated clock, lockstep bus, deterministic, faster than real time);
 --realtime paces to the wall clock on the config's bus (virtual unless --bus says otherwise).
-Without --scenario it runs the built-in demo. Writes the bus log (candump format; .asc/.blf by
---log-name extension), telemetry.csv, summary.json and report.png into --out (default
-runs/<timestamp>/). Exit 0 when every expectation passes, 1 when one fails, 2 on a bad file.
+Without --scenario it runs the built-in demo. Writes the bus log (candump format; .asc/.blf/.trc/
+.csv by --log-name extension), telemetry.csv, summary.json and report.png into --out (default
+runs/<timestamp>/); every output is checked before the run starts. The bus log carries the
+bus's channel name and absolute times: the run's t = 0 is --log-epoch (lockstep default
+2000-01-01T00:00:00Z, so equal seeds give equal logs; real time: the wall clock).
+Exit 0 when every expectation passes, 1 when one fails, 2 on a bad file or argument.
 """
 
 from __future__ import annotations
 
+import copy
 import csv
 import datetime as _dt
 import json
-import math
+import os
 import sys
+import time
 from pathlib import Path
 
 import can
@@ -29,13 +34,109 @@ def add_arguments(p) -> None:
     p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
                    help="override a config field, e.g. --set controller.loop_rate_hz=500 (repeatable)")
     p.add_argument("--realtime", action="store_true", help="pace to the wall clock on a real-time bus")
-    p.add_argument("--bus", help="bus spec overriding the config, e.g. socketcan:vcan0 or virtual:demo")
+    p.add_argument("--bus", help="with --realtime: bus spec overriding the config, e.g. socketcan:vcan0 or "
+                                 "virtual:demo (a lockstep run always uses its own simulated bus)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: the scenario's length)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random choice (faults, noise)")
     p.add_argument("--out", help="output folder (default runs/<timestamp>/)")
-    p.add_argument("--log-name", default="bus.log", help="bus log file name; .log candump, .asc, .blf")
+    p.add_argument("--log-name", default="bus.log",
+                   help="bus log file name inside --out: " + ", ".join(LOG_FORMATS) + " (default bus.log)")
+    p.add_argument("--log-epoch", metavar="TIME",
+                   help="absolute time of the run's t = 0 in the bus log: Unix seconds, ISO 8601 "
+                        "(2024-05-01T12:00:00Z) or 'now' (default: 2000-01-01T00:00:00Z in lockstep, "
+                        "the wall clock in real time)")
     p.add_argument("--no-plot", action="store_true", help="skip report.png")
     rt_args.add_arguments(p)
+
+
+#: bus log formats (python-can's writers) by --log-name extension
+LOG_FORMATS = {".log": "candump -L", ".asc": "Vector ASC", ".blf": "Vector BLF", ".trc": "PEAK TRC",
+               ".csv": "python-can CSV"}
+OUTPUTS = ("telemetry.csv", "summary.json", "report.png")
+#: t = 0 of a lockstep run in its bus log: a fixed, plausible date (candump's tools treat 0 s as
+#: "no time yet": log2asc repeated its header for every frame of 1970's first second)
+DEFAULT_LOG_EPOCH = 946_684_800.0   # 2000-01-01T00:00:00Z
+_LATEST_EPOCH = 4_102_444_800.0      # 2100-01-01T00:00:00Z
+
+
+def check_log_name(name: str) -> str:
+    """A plain file name with a known extension, written inside --out (never a path)."""
+    bad = ("" if name and name == os.path.basename(name) and "/" not in name and "\\" not in name
+           and not name.startswith(".") and name.isprintable() else "a plain file name (no folder)")
+    if not bad and Path(name).suffix.lower() not in LOG_FORMATS:
+        bad = f"a file name ending in {', '.join(LOG_FORMATS)}"
+    if not bad and name in OUTPUTS:
+        bad = f"a name other than the run's {', '.join(OUTPUTS)}"
+    if bad:
+        raise ConfigError(f"--log-name: must be {bad}, got {name!r}")
+    return name
+
+
+def parse_log_epoch(text: str | None, realtime: bool) -> float | None:
+    """--log-epoch in Unix seconds; None: the default of the mode (real time: the wall clock)."""
+    if text is None:
+        return None if realtime else DEFAULT_LOG_EPOCH
+    t = text.strip()
+    if t.lower() == "now":
+        return time.time()
+    try:
+        value = float(t)
+    except ValueError:
+        try:
+            d = _dt.datetime.fromisoformat(t)
+        except ValueError:
+            raise ConfigError(f"--log-epoch: expected Unix seconds, an ISO 8601 time such as "
+                              f"2024-05-01T12:00:00Z, or 'now', got {text!r}") from None
+        if d.tzinfo is None:
+            d = d.replace(tzinfo=_dt.timezone.utc)
+        value = d.timestamp()
+    if not (1.0 <= value < _LATEST_EPOCH):
+        raise ConfigError(f"--log-epoch: must be after 1970-01-01T00:00:01Z and before 2100, got {text!r}")
+    return value
+
+
+def prepare_out(out: Path, names) -> None:
+    """Create --out and check that every output can be written there, before any work."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise ConfigError(f"--out {out}: exists and is not a folder") from None
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot create: {exc.strerror or exc}") from None
+    if not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder")
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ConfigError(f"--out {out}: not writable")
+    for name in names:
+        f = out / name
+        if f.is_symlink():
+            raise ConfigError(f"--out: {f} is a symbolic link: holocart writes plain files inside --out only")
+        if f.exists() and not f.is_file():
+            raise ConfigError(f"--out: {f} exists and is not a file")
+        if f.exists() and not os.access(f, os.W_OK):
+            raise ConfigError(f"--out: {f} is not writable")
+
+
+def log_messages(frames, channel: str, epoch: float | None, wall_start: float | None):
+    """The frames as they go into the bus log: on `channel`, at epoch + the run time.
+
+    Lockstep frames carry simulated time from 0; in real time an interface stamps frames with
+    the wall clock (virtual, socketcan) or with the run time (lockstep on the wall clock):
+    `wall_start` (the wall clock at t = 0) tells which is which. Copies: received frames are
+    shared and read-only.
+    """
+    for msg in frames:
+        t = msg.timestamp
+        if wall_start is not None:
+            if t > 1e8:        # stamped by the interface with the wall clock
+                t -= wall_start
+            base = wall_start if epoch is None else epoch
+        else:
+            base = epoch
+        out = copy.copy(msg)
+        out.timestamp = base + t
+        out.channel = channel
+        yield out
 
 
 def _fmt3(v) -> str:
@@ -100,10 +201,13 @@ def build_summary(cfg, scenario, result, args_seed: int, mode: str) -> dict:
     }
 
 
-def write_outputs(out: Path, cfg, scenario, result, summary: dict, log_name: str, plot: bool) -> None:
+def write_outputs(out: Path, cfg, scenario, result, summary: dict, log_name: str, plot: bool,
+                  channel: str | None = None, epoch: float | None = DEFAULT_LOG_EPOCH,
+                  wall_start: float | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
+    channel = "".join(c if c.isprintable() and not c.isspace() else "_" for c in str(channel or cfg.bus.channel))
     with can.Logger(str(out / log_name)) as logger:
-        for msg in result.frames:
+        for msg in log_messages(result.frames, channel, epoch, wall_start):
             logger.on_message_received(msg)
     tel = result.telemetry
     names = [w.name for w in cfg.wheels]
@@ -135,22 +239,37 @@ def _progress(now: float, total: float) -> None:
 def run(args) -> int:
     from sim.bench import Bench
 
+    from bus.factory import resolve_bus
+
     cfg = load_robot(args.config, args.set)
     scenario = load_scenario(args.scenario, cfg) if args.scenario else demo()
-    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
-        raise ConfigError(f"--duration: must be > 0, got {args.duration}")
+    # every argument is checked before anything is opened or run
+    rt_args.check_seconds(args.duration, "--duration")
+    if args.bus is not None and not args.realtime:
+        raise ConfigError(f"--bus {args.bus}: only with --realtime (a lockstep run uses its own simulated bus)")
+    channel = cfg.bus.channel
+    if args.realtime:
+        channel = resolve_bus(cfg.bus, args.bus).channel or channel
+    log_name = check_log_name(args.log_name)
+    epoch = parse_log_epoch(args.log_epoch, args.realtime)
+    spin = rt_args.spin_s(args)
+    rt = rt_args.options(args, collect=False)
     out = Path(args.out) if args.out else Path("runs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    prepare_out(out, (log_name, *OUTPUTS))
     bench = Bench(cfg, scenario, realtime=args.realtime, bus_spec=args.bus, seed=args.seed,
-                  duration_s=args.duration, spin_s=rt_args.spin_s(args),
-                  rt=rt_args.options(args, collect=False))
+                  duration_s=args.duration, spin_s=spin, rt=rt)
     mode = "real time" if args.realtime else "lockstep"
     print(f"holocart run: {cfg.name}, scenario {scenario.name}, {bench.duration_s:g} s, {mode}"
           + (f" on {args.bus}" if args.bus else ""), flush=True)
+    wall_start = time.time() if args.realtime else None
     result = bench.run(progress=_progress if args.realtime and sys.stderr.isatty() else None)
     if args.realtime and sys.stderr.isatty():
         sys.stderr.write("\n")
     summary = build_summary(cfg, scenario, result, args.seed, mode)
-    write_outputs(out, cfg, scenario, result, summary, args.log_name, not args.no_plot)
+    summary["bus_log"] = {"file": log_name, "channel": channel,
+                          "epoch": epoch if epoch is not None else wall_start}
+    write_outputs(out, cfg, scenario, result, summary, log_name, not args.no_plot, channel=channel,
+                  epoch=epoch, wall_start=wall_start)
     print(summary_table(summary))
-    print(f"wrote {out}/: {args.log_name}, telemetry.csv, summary.json" + ("" if args.no_plot else ", report.png"))
+    print(f"wrote {out}/: {log_name}, telemetry.csv, summary.json" + ("" if args.no_plot else ", report.png"))
     return 0 if summary["expectations"]["passed"] else 1

@@ -26,6 +26,19 @@ def add_arguments(p, *, priority_default: int = 0, lock_default: bool = False, p
                    help="mlockall: never page the process out")
 
 
+MAX_SECONDS = 1e6   # ~11.6 days: longer runs omit --duration and stop with Ctrl-C
+
+
+def check_seconds(value: float | None, flag: str, *, zero: bool = False, most: float = MAX_SECONDS) -> None:
+    """A length of time from the command line: finite, > 0 (or >= 0 with `zero`), at most `most`;
+    else a one-line ConfigError naming the option."""
+    if value is None:
+        return
+    low_ok = value >= 0 if zero else value > 0
+    if not (low_ok and value <= most):
+        raise ConfigError(f"{flag}: must be {'>=' if zero else '>'} 0 and at most {most:g} s, got {value:g}")
+
+
 def options(args, *, collect: bool = True) -> RealtimeOptions:
     """RealtimeOptions from the parsed arguments; a bad value is a one-line ConfigError."""
     if not 0 <= args.rt_priority <= 99:

@@ -1,7 +1,8 @@
 """Scenario files: a timeline of twist phases, faults at times, and expectations checked by the bench.
 
 A bench engineer writes one YAML per test case (configs/scenarios/*.yaml). Validation uses the same
-one-line `file:line: field: reason` errors as robot configs.
+one-line `file:line: field: reason` errors as robot configs, and the same bounds: every number is
+finite and within a physical range.
 """
 
 from __future__ import annotations
@@ -11,10 +12,14 @@ from typing import Annotated, Literal, Union
 
 from pydantic import Field, model_validator
 
-from firmware.config import _Model, read_yaml, validate
+from firmware.config import Bounded, _FieldError, _Model, read_yaml, validate
 
 PosFloat = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
+Time = Bounded(ge=0.0, le=100_000.0)           # s from the start of the run
+Span = Bounded(gt=0.0, le=100_000.0)           # s
+Speed = Bounded(ge=-100.0, le=100.0)           # m/s or rad/s of a commanded twist
+Tolerance = Bounded(gt=0.0, le=10_000.0)
 
 
 class Phase(_Model):
@@ -25,8 +30,8 @@ class Phase(_Model):
     """
 
     name: Annotated[str, Field(min_length=1)]
-    for_s: PosFloat
-    twist: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    for_s: Bounded(gt=0.0, le=3600.0)
+    twist: tuple[Speed, Speed, Speed] = (0.0, 0.0, 0.0)
     frame: Literal["body", "field"] = "body"
     stream: bool = True
 
@@ -37,16 +42,16 @@ WheelRef = Union[int, str]
 class Event(_Model):
     """Something that happens at `at_s`: a fault, a command, or the end of a fault (`for_s`)."""
 
-    at_s: NonNeg
+    at_s: Time
     do: Literal["drop", "delay", "duplicate", "corrupt", "bus_off", "driver_silent", "driver_reset",
                 "encoder_dead", "encoder_noise", "encoder_missed", "friction", "estop", "reset",
                 "enable", "disable"]
-    for_s: PosFloat | None = None
-    ids: list[Annotated[int, Field(ge=0, le=0x7FF)]] | None = None
+    for_s: Span | None = None
+    ids: list[Annotated[int, Field(ge=0, le=0x7FF)]] | None = Field(default=None, max_length=2048)
     probability: Annotated[float, Field(ge=0, le=1)] = 1.0
-    delay_s: NonNeg = 0.0
+    delay_s: Bounded(ge=0.0, le=10.0) = 0.0
     wheel: WheelRef | None = None
-    friction_mu: NonNeg | None = None
+    friction_mu: Bounded(ge=0.0, le=10.0) | None = None
 
     @model_validator(mode="after")
     def _needs(self) -> "Event":
@@ -73,18 +78,19 @@ class Expectation(_Model):
     """
 
     name: str | None = None
-    at_s: NonNeg | None = None
-    pose: tuple[float, float, float] | None = None
-    tolerance_m: PosFloat = 0.05
-    tolerance_deg: PosFloat = 5.0
+    at_s: Time | None = None
+    pose: tuple[Bounded(ge=-10_000.0, le=10_000.0), Bounded(ge=-10_000.0, le=10_000.0),
+                Bounded(ge=-360.0, le=360.0)] | None = None
+    tolerance_m: Tolerance = 0.05
+    tolerance_deg: Bounded(gt=0.0, le=360.0) = 5.0
     controller_state: Literal["INACTIVE", "ACTIVE", "FAULT"] | None = None
-    wheels_stopped_within_ms: PosFloat | None = None
+    wheels_stopped_within_ms: Bounded(gt=0.0, le=1e8) | None = None
     after: Annotated[int, Field(ge=0)] | None = None
-    stop_tolerance_rad_s: PosFloat = 0.05
-    max_twist_error: PosFloat | None = None
+    stop_tolerance_rad_s: Tolerance = 0.05
+    max_twist_error: Tolerance | None = None
     phase: str | None = None
-    settle_s: NonNeg = 0.5
-    max_odometry_error_m: PosFloat | None = None
+    settle_s: Time = 0.5
+    max_odometry_error_m: Tolerance | None = None
 
     @model_validator(mode="after")
     def _one(self) -> "Expectation":
@@ -112,18 +118,20 @@ class Scenario(_Model):
     name: Annotated[str, Field(min_length=1)]
     description: str = ""
     enable: bool = True
-    phases: list[Phase] = Field(min_length=1)
-    events: list[Event] = Field(default_factory=list)
-    expect: list[Expectation] = Field(default_factory=list)
+    phases: list[Phase] = Field(min_length=1, max_length=10_000)
+    events: list[Event] = Field(default_factory=list, max_length=10_000)
+    expect: list[Expectation] = Field(default_factory=list, max_length=10_000)
 
     @model_validator(mode="after")
     def _refs(self) -> "Scenario":
         names = [p.name for p in self.phases]
         for i, e in enumerate(self.expect):
             if e.phase is not None and e.phase not in names:
-                raise ValueError(f"expect[{i}].phase: no phase named '{e.phase}' (phases: {', '.join(names)})")
+                raise _FieldError(("expect", i, "phase"),
+                                  f"no phase named '{e.phase}' (phases: {', '.join(names)})")
             if e.after is not None and e.after >= len(self.events):
-                raise ValueError(f"expect[{i}].after: no event {e.after} (there are {len(self.events)})")
+                raise _FieldError(("expect", i, "after"), f"no event {e.after} (there are {len(self.events)}"
+                                  + (f": 0..{len(self.events) - 1})" if self.events else ")"))
         return self
 
     @property

@@ -8,6 +8,33 @@ import socket
 import pytest
 
 # --------------------------------------------------------------------------
+# python-can's own configuration (CAN_INTERFACE / CAN_CHANNEL / CAN_BITRATE /
+# CAN_CONFIG, ~/.canrc, ~/.can, ~/can.conf) is honoured by the node and host
+# commands.  The suite must not depend on the machine's: every test runs with
+# HOME in an empty folder, without those variables (subprocesses inherit
+# both) and, in this process, without /etc/can.conf.  matplotlib keeps its
+# font cache where it was (MPLCONFIGDIR), or each run would rebuild it.
+
+_CAN_VARS = ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _no_machine_python_can_config(tmp_path_factory):
+    import can.util
+
+    home = tmp_path_factory.mktemp("home")
+    with pytest.MonkeyPatch.context() as mp:
+        if "MPLCONFIGDIR" not in os.environ:
+            cache = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+            mp.setenv("MPLCONFIGDIR", os.path.join(cache, "matplotlib"))
+        mp.setenv("HOME", str(home))
+        for name in list(os.environ):
+            if name.startswith(_CAN_VARS):
+                mp.delenv(name)
+        mp.setattr(can.util, "CONFIG_FILES", [f for f in can.util.CONFIG_FILES if f.startswith("~")])
+        yield home
+
+# --------------------------------------------------------------------------
 # Real SocketCAN (vcan0)
 #
 # Tests that need a real SocketCAN interface take the ``vcan_channel``

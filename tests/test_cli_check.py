@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -16,8 +15,9 @@ KIWI = (ROOT / "configs" / "kiwi3.yaml").read_text()
 
 
 def holocart(*args: str) -> subprocess.CompletedProcess:
-    exe = shutil.which("holocart")
-    cmd = [exe] if exe else [sys.executable, "-m", "sim.cli"]
+    # the console script of the Python running the tests, not another holocart on PATH
+    exe = Path(sys.executable).with_name("holocart")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "sim.cli"]
     return subprocess.run(cmd + list(args), capture_output=True, text=True, cwd=ROOT, timeout=120)
 
 
@@ -53,7 +53,7 @@ def test_check_json_reports_the_same_numbers_as_the_model():
     (lambda t: t.replace("mass_kg: 6.0", "mass_kgs: 6.0"), "unknown key 'mass_kgs' (did you mean 'mass_kg'?)"),
     (lambda t: t.replace("mass_kg: 6.0", "mass_kg: [6]"), "chassis.mass_kg: must be a number"),
     (lambda t: t.replace("radius_m: 0.03, node_id: 2", "radius_m: -0.03, node_id: 2"),
-     "wheels[1].radius_m: must be > 0, got -0.03"),
+     "wheels[1].radius_m: must be >= 0.005, got -0.03"),
     (lambda t: t.replace("[0.075, 0.129904]", "[0.3, 0.0]").replace("[0.075, -0.129904]", "[0.0, 0.0]"),
      "wheels: contact points are collinear"),
     (lambda t: t.replace("rolling_direction_deg: 150", "rolling_direction_deg: 30")
