@@ -1,9 +1,10 @@
 """Scenario files: a timeline of twist phases, faults at times, and expectations checked by the bench.
 
 A bench engineer writes one YAML per test case (configs/scenarios/*.yaml). Validation uses the same
-one-line `file:line: field: reason` errors as robot configs, and refuses anything timed after the
-scenario's end. A wheel is named by slot, by name, or by a geometric role (`front_left`, ...) that
-resolves on any robot, so that every shipped scenario runs on every shipped robot.
+one-line `file:line: field: reason` errors as robot configs, and the same bounds: every number is
+finite and within a physical range. It refuses anything timed after the scenario's end. A wheel
+is named by slot, by name, or by a geometric role (`front_left`, ...) that resolves on any robot,
+so that every shipped scenario runs on every shipped robot.
 """
 
 from __future__ import annotations
@@ -14,10 +15,14 @@ from typing import Annotated, Literal, Union
 
 from pydantic import Field, field_validator, model_validator
 
-from firmware.config import ConfigError, _GeometryError, _line_map, _Model, read_yaml, validate
+from firmware.config import Bounded, ConfigError, _FieldError, _line_map, _Model, read_yaml, validate
 
 PosFloat = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
+Time = Bounded(ge=0.0, le=100_000.0)           # s from the start of the run
+Span = Bounded(gt=0.0, le=100_000.0)           # s
+Speed = Bounded(ge=-100.0, le=100.0)           # m/s or rad/s of a commanded twist
+Tolerance = Bounded(gt=0.0, le=10_000.0)
 
 #: times closer than this are the same instant (sums of phase lengths in floating point)
 TIME_EPS_S = 1e-9
@@ -31,8 +36,8 @@ class Phase(_Model):
     """
 
     name: Annotated[str, Field(min_length=1)]
-    for_s: PosFloat
-    twist: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    for_s: Bounded(gt=0.0, le=3600.0)
+    twist: tuple[Speed, Speed, Speed] = (0.0, 0.0, 0.0)
     frame: Literal["body", "field"] = "body"
     stream: bool = True
 
@@ -43,19 +48,19 @@ WheelRef = Union[int, str]
 class Event(_Model):
     """Something that happens at `at_s`: a fault, a command, or the end of a fault (`for_s`)."""
 
-    at_s: NonNeg
+    at_s: Time
     do: Literal["drop", "delay", "duplicate", "corrupt", "bus_off", "driver_silent", "driver_reset",
                 "encoder_dead", "encoder_noise", "encoder_missed", "friction", "estop", "reset",
                 "enable", "disable", "inject"]
-    for_s: PosFloat | None = None
-    ids: list[Annotated[int, Field(ge=0, le=0x7FF)]] | None = None
+    for_s: Span | None = None
+    ids: list[Annotated[int, Field(ge=0, le=0x7FF)]] | None = Field(default=None, max_length=2048)
     probability: Annotated[float, Field(ge=0, le=1)] = 1.0
-    delay_s: NonNeg = 0.0
+    delay_s: Bounded(ge=0.0, le=10.0) = 0.0
     wheel: WheelRef | None = None
-    friction_mu: NonNeg | None = None
+    friction_mu: Bounded(ge=0.0, le=10.0) | None = None
     frame_id: Annotated[int, Field(ge=0, le=0x7FF)] | None = None   # inject: a rogue node's frame
     data: str | None = None                                         # inject: payload as hex
-    period_s: PosFloat | None = None                                # inject: repeat until for_s ends
+    period_s: Span | None = None                                # inject: repeat until for_s ends
 
     @field_validator("data")
     @classmethod
@@ -106,19 +111,20 @@ class Expectation(_Model):
     """
 
     name: str | None = None
-    at_s: NonNeg | None = None
-    pose: tuple[float, float, float] | None = None
-    tolerance_m: PosFloat = 0.05
-    tolerance_deg: PosFloat = 5.0
+    at_s: Time | None = None
+    pose: tuple[Bounded(ge=-10_000.0, le=10_000.0), Bounded(ge=-10_000.0, le=10_000.0),
+                Bounded(ge=-360.0, le=360.0)] | None = None
+    tolerance_m: Tolerance = 0.05
+    tolerance_deg: Bounded(gt=0.0, le=360.0) = 5.0
     controller_state: Literal["INACTIVE", "ACTIVE", "FAULT"] | None = None
-    wheels_stopped_within_ms: PosFloat | None = None
+    wheels_stopped_within_ms: Bounded(gt=0.0, le=1e8) | None = None
     after: Annotated[int, Field(ge=0)] | None = None
     wheels: Literal["all", "others"] = "all"
-    stop_tolerance_rad_s: PosFloat = 0.05
-    max_twist_error: PosFloat | None = None
+    stop_tolerance_rad_s: Tolerance = 0.05
+    max_twist_error: Tolerance | None = None
     phase: str | None = None
-    settle_s: NonNeg = 0.5
-    max_odometry_error_m: PosFloat | None = None
+    settle_s: Time = 0.5
+    max_odometry_error_m: Tolerance | None = None
 
     @model_validator(mode="after")
     def _one(self) -> "Expectation":
@@ -146,20 +152,22 @@ class Scenario(_Model):
     name: Annotated[str, Field(min_length=1)]
     description: str = ""
     enable: bool = True
-    phases: list[Phase] = Field(min_length=1)
-    events: list[Event] = Field(default_factory=list)
-    expect: list[Expectation] = Field(default_factory=list)
+    phases: list[Phase] = Field(min_length=1, max_length=10_000)
+    events: list[Event] = Field(default_factory=list, max_length=10_000)
+    expect: list[Expectation] = Field(default_factory=list, max_length=10_000)
 
     @model_validator(mode="after")
     def _refs(self) -> "Scenario":
         names = [p.name for p in self.phases]
         for i, e in enumerate(self.expect):
             if e.phase is not None and e.phase not in names:
-                raise ValueError(f"expect[{i}].phase: no phase named '{e.phase}' (phases: {', '.join(names)})")
+                raise _FieldError(("expect", i, "phase"),
+                                  f"no phase named '{e.phase}' (phases: {', '.join(names)})")
             if e.after is not None and e.after >= len(self.events):
-                raise ValueError(f"expect[{i}].after: no event {e.after} (there are {len(self.events)})")
+                raise _FieldError(("expect", i, "after"), f"no event {e.after} (there are {len(self.events)}"
+                                  + (f": 0..{len(self.events) - 1})" if self.events else ")"))
             if e.wheels == "others" and (e.after is None or self.events[e.after].wheel is None):
-                raise _GeometryError(("expect", i, "wheels"), "'others' means every wheel but the one event "
+                raise _FieldError(("expect", i, "wheels"), "'others' means every wheel but the one event "
                                      "`after` names: that event needs `wheel:`")
         return self
 
@@ -170,16 +178,16 @@ class Scenario(_Model):
         end = self.duration_s
         for i, e in enumerate(self.events):
             if e.at_s >= end - TIME_EPS_S:
-                raise _GeometryError(("events", i, "at_s"), f"{e.at_s:g} s is not before the end of the "
+                raise _FieldError(("events", i, "at_s"), f"{e.at_s:g} s is not before the end of the "
                                      f"scenario ({end:g} s, the sum of the phases' for_s): it would never act")
         for i, x in enumerate(self.expect):
             if x.at_s is not None and x.at_s > end + TIME_EPS_S:
-                raise _GeometryError(("expect", i, "at_s"), f"{x.at_s:g} s is after the end of the scenario "
+                raise _FieldError(("expect", i, "at_s"), f"{x.at_s:g} s is after the end of the scenario "
                                      f"({end:g} s, the sum of the phases' for_s)")
             if x.wheels_stopped_within_ms is not None and x.after is not None and x.after < len(self.events):
                 deadline = self.events[x.after].at_s + x.wheels_stopped_within_ms / 1000.0
                 if deadline > end + TIME_EPS_S:
-                    raise _GeometryError(("expect", i, "wheels_stopped_within_ms"),
+                    raise _FieldError(("expect", i, "wheels_stopped_within_ms"),
                                          f"the deadline {deadline:g} s (event {x.after} at "
                                          f"{self.events[x.after].at_s:g} s + {x.wheels_stopped_within_ms:g} ms) "
                                          f"is after the end of the scenario ({end:g} s)")

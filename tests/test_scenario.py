@@ -152,13 +152,14 @@ def test_wheels_others_is_judged_without_that_wheel():
 # --- twists the robot cannot follow --------------------------------------------------------------
 
 def test_a_twist_beyond_the_wire_and_the_limits_warns_in_one_line(tmp_path, capsys):
-    text = "name: x\nphases:\n  - {name: ok, for_s: 0.2, twist: [0.3, 0, 0]}\n  - {name: fast, for_s: 0.2, twist: [1e9, 0, 0]}\n"
+    # (a 1e9 m/s twist is not physical: the file is refused, see test_hostile_configs)
+    text = "name: x\nphases:\n  - {name: ok, for_s: 0.2, twist: [0.3, 0, 0]}\n  - {name: fast, for_s: 0.2, twist: [40, 0, 0]}\n"
     path = write(tmp_path, text)
     assert main(["run", MECANUM, "--scenario", path, "--out", str(tmp_path / "o"), "--no-plot"]) == 0
     warns = [l for l in capsys.readouterr().err.splitlines() if "warning" in l]
     assert len(warns) == 1
     w = warns[0]
-    assert w.startswith(f"holocart run: warning: {path}:4: phases[1].twist: (1e+09, 0, 0) on mecanum4:")
+    assert w.startswith(f"holocart run: warning: {path}:4: phases[1].twist: (40, 0, 0) on mecanum4:")
     assert "vx beyond the wire range of TwistCommand (vx -32.768..32.767)" in w
     assert "max_linear_speed_m_s 1" in w
 
