@@ -8,8 +8,12 @@ float for the nodes.
 - `SimClock`: time moves only when told (`advance_to`, or `sleep_until`, which *is* an advance).
   Deterministic and as fast as the CPU allows. Its `now` can be handed to the lockstep bus as
   its clock, so frame timestamps and node time are one time base.
-- `RealClock(spin_s=...)`: `time.monotonic_ns()` from 0 at construction. `sleep_until(t)`
-  sleeps with `time.sleep` until `spin_s` before the deadline and then busy-waits the rest.
+- `RealClock(spin_s=..., max_gap_s=...)`: `time.monotonic_ns()` from 0 at construction.
+  `sleep_until(t)` sleeps with `time.sleep` until `spin_s` before the deadline and then
+  busy-waits the rest. With `max_gap_s`, a host stall pauses the clock: two readings are never
+  more than `max_gap_s` apart, the excess is dropped and counted (`pauses`, `paused_s`), so an
+  emulated world (plant and drivers in one process) stops with the host instead of running its
+  physics through the stall on the commands of before it.
   `spin_s=0` is a plain sleep. Measured with `python3 -m firmware.clock` (1 ms period, 5000 wakes
   per row, a 2-CPU VM shared with other jobs at load ~1.2-1.4; two runs, ranges):
 
@@ -131,27 +135,53 @@ class RealClock:
 
     simulated = False
 
-    __slots__ = ("spin_s", "_spin_ns", "_t0")
+    __slots__ = ("spin_s", "_spin_ns", "_t0", "max_gap_s", "_gap_ns", "_last", "pauses", "_paused_ns")
 
-    def __init__(self, spin_s: float = DEFAULT_SPIN_S):
+    def __init__(self, spin_s: float = DEFAULT_SPIN_S, max_gap_s: float | None = None):
         """spin_s: busy-wait this long before each deadline; 0 only sleeps; `math.inf` never
         sleeps (poll: a whole core, but no wake-up latency, which on a virtual machine whose idle
-        vCPU the hypervisor deschedules is what makes a loop late)."""
+        vCPU the hypervisor deschedules is what makes a loop late).
+
+        max_gap_s: pause over host stalls (see the module docstring); None follows the wall
+        clock strictly, as firmware under test must."""
         if not spin_s >= 0.0:
             raise ValueError(f"spin_s must be >= 0, got {spin_s}")
+        if max_gap_s is not None and not (max_gap_s > 0.0 and math.isfinite(max_gap_s)):
+            raise ValueError(f"max_gap_s must be a finite number > 0, got {max_gap_s}")
         self.spin_s = float(spin_s)
         self._spin_ns = _NEVER_SLEEP_NS if math.isinf(spin_s) else to_ns(spin_s)
+        self.max_gap_s = max_gap_s
+        self._gap_ns = 0 if max_gap_s is None else to_ns(max_gap_s)
         self._t0 = time.monotonic_ns()
+        self._last = self._t0
+        self.pauses = 0
+        self._paused_ns = 0
+
+    def _read(self) -> int:
+        m = time.monotonic_ns()
+        if self._gap_ns:
+            d = m - self._last
+            if d > self._gap_ns:   # the host stalled: the world waits for it
+                self._t0 += d - self._gap_ns
+                self._paused_ns += d - self._gap_ns
+                self.pauses += 1
+            self._last = m
+        return m - self._t0
 
     def now_ns(self) -> int:
-        return time.monotonic_ns() - self._t0
+        return self._read()
 
     def now(self) -> float:
-        return (time.monotonic_ns() - self._t0) / _NS
+        return self._read() / _NS
+
+    @property
+    def paused_s(self) -> float:
+        """Wall time dropped over host stalls (with max_gap_s)."""
+        return self._paused_ns / _NS
 
     def restart(self) -> None:
         """Make now 0 again: a run's time starts when its tasks do, not when setup began."""
-        self._t0 = time.monotonic_ns()
+        self._t0 = self._last = time.monotonic_ns()
 
     def sleep_until_ns(self, t_ns: int) -> None:
         mono = time.monotonic_ns
@@ -178,10 +208,10 @@ class RealClock:
     def wait_ns(self, t_ns: int) -> int:
         """sleep_until_ns(t_ns), then now_ns()."""
         self.sleep_until_ns(t_ns)
-        return time.monotonic_ns() - self._t0
+        return self._read()
 
     def __repr__(self) -> str:
-        return f"RealClock(spin_s={self.spin_s:g}, now={self.now():.6f})"
+        return f"RealClock(spin_s={self.spin_s:g}, max_gap_s={self.max_gap_s}, now={self.now():.6f})"
 
 
 def measure_lateness(spin_s: float, period_s: float = 1e-3, samples: int = 2000) -> dict:

@@ -155,12 +155,19 @@ def _warner(name: str):
     return warn
 
 
-def _clock(args):
-    from firmware.clock import RealClock
+#: `holocart drivers` pauses its world over host stalls longer than this many driver periods
+STALL_PERIODS = 5
+
+
+def _clock(args, default_gap_s: float | None = None):
+    """The wall clock of a node command: its spin, and whether it pauses over host stalls
+    (--max-gap-ms; `default_gap_s` when not given, 0 = never)."""
+    from firmware.clock import DEFAULT_SPIN_S, RealClock
 
     spin = rt_args.spin_s(args)
     rt_args.options(args)  # bad options fail before a bus is opened
-    return RealClock() if spin is None else RealClock(spin_s=spin)
+    gap = rt_args.max_gap_s(args, default_gap_s)
+    return RealClock(DEFAULT_SPIN_S if spin is None else spin, max_gap_s=gap)
 
 
 # --- holocart controller ---------------------------------------------------------------------------
@@ -209,7 +216,9 @@ class drivers:
         from sim.plant import Plant
 
         cfg = load_robot(args.config, args.set)
-        clock = _clock(args)  # bad options fail before the buses are opened
+        # the emulated world (plant and drivers) pauses over host stalls longer than a few
+        # driver periods, instead of running its physics through them on stale currents
+        clock = _clock(args, STALL_PERIODS / cfg.drivers.loop_rate_hz)  # (checked before any bus opens)
         choice = _choose(cfg.bus, args, "drivers")
         _check_duration(args)
         plant = Plant(cfg)
@@ -237,7 +246,9 @@ class drivers:
             def report():
                 t = plant.truth()
                 return {"drivers": {d.node_id: d.counters() for d in nodes},
-                        "truth": {"x": t.x, "y": t.y, "heading": t.heading, "vx": t.vx, "vy": t.vy, "wz": t.wz}}
+                        "truth": {"x": t.x, "y": t.y, "heading": t.heading, "vx": t.vx, "vy": t.vy, "wz": t.wz},
+                        "clock": {"max_gap_s": clock.max_gap_s, "pauses": clock.pauses,
+                                  "paused_s": clock.paused_s}}
             return _run_realtime(build, clock, args, report, "drivers")
         finally:
             for b in buses:

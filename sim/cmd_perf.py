@@ -40,7 +40,7 @@ def add_arguments(p) -> None:
     p.add_argument("--rt-seconds", type=float, default=10.0, help="length of each real-time run (0 skips them)")
     p.add_argument("--rt-rounds", type=int, default=3, help="interleaved rounds of the real-time runs (median reported)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
-    rt_args.add_arguments(p, lock_default=True, poll_default=True,
+    rt_args.add_arguments(p, lock_default=True, poll_default=True, stall_option=False,
                           cpu_help=" (default: the last CPU this process may use)")
 
 

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import can
 
+from firmware.clock import DEFAULT_SPIN_S, RealClock
 from firmware.config import ConfigError, load_robot
 from sim import metrics, rt_args
 from sim.progress import RunProgress
@@ -296,10 +297,14 @@ def run(args) -> int:
     epoch = parse_log_epoch(args.log_epoch, args.realtime)
     spin = rt_args.spin_s(args)
     rt = rt_args.options(args, collect=False)
+    gap = rt_args.max_gap_s(args, None)
+    clock = None
+    if args.realtime and gap is not None:   # the whole robot pauses over host stalls
+        clock = RealClock(DEFAULT_SPIN_S if spin is None else spin, max_gap_s=gap)
     out = Path(args.out) if args.out else Path("runs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     prepare_out(out, (log_name, *OUTPUTS))
     bench = Bench(cfg, scenario, realtime=args.realtime, bus_spec=args.bus, seed=args.seed,
-                  duration_s=args.duration, spin_s=spin, rt=rt)
+                  duration_s=args.duration, spin_s=spin, rt=rt, clock=clock)
     mode = "real time" if args.realtime else "lockstep"
     print(f"holocart run: {cfg.name}, scenario {scenario.name}, {bench.duration_s:g} s, {mode}"
           + (f" on {args.bus}" if args.bus else ""), flush=True)

@@ -10,7 +10,7 @@ from firmware.realtime import RealtimeOptions, parse_cpus
 
 
 def add_arguments(p, *, priority_default: int = 0, lock_default: bool = False, poll_default: bool = False,
-                  cpu_help: str = "") -> None:
+                  cpu_help: str = "", stall_option: bool = True) -> None:
     g = p.add_argument_group("real-time host options (Linux)")
     g.add_argument("--spin-us", type=float, help="busy-wait this long before each deadline "
                                                   "(default: the measured setting, 0 = plain sleep)")
@@ -24,6 +24,12 @@ def add_arguments(p, *, priority_default: int = 0, lock_default: bool = False, p
     g.add_argument("--cpu", metavar="LIST", help="pin the process to these CPUs, e.g. 1 or 2-3" + cpu_help)
     g.add_argument("--lock-memory", action=argparse.BooleanOptionalAction, default=lock_default,
                    help="mlockall: never page the process out")
+    if not stall_option:
+        return
+    g.add_argument("--max-gap-ms", type=float, metavar="MS",
+                   help="pause the clock over host stalls: two wake-ups never more than MS apart, the "
+                        "excess is dropped and counted (0 = follow the wall clock strictly; default: "
+                        "5 driver periods for `holocart drivers`, the emulated world; 0 elsewhere)")
 
 
 MAX_SECONDS = 1e6   # ~11.6 days: longer runs omit --duration and stop with Ctrl-C
@@ -49,6 +55,16 @@ def options(args, *, collect: bool = True) -> RealtimeOptions:
         raise ConfigError(f"--cpu: {e}") from None
     return RealtimeOptions(priority=args.rt_priority, cpus=cpus, lock_memory=args.lock_memory,
                            collect=collect, poll=spin_s(args) == math.inf)
+
+
+def max_gap_s(args, default: float | None) -> float | None:
+    """--max-gap-ms in seconds (None: follow the wall clock), or `default` when not given."""
+    ms = getattr(args, "max_gap_ms", None)
+    if ms is None:
+        return default
+    if not (ms >= 0 and math.isfinite(ms) and ms <= MAX_SECONDS * 1e3):
+        raise ConfigError(f"--max-gap-ms: must be >= 0 (0 = off) and finite, got {ms:g}")
+    return ms * 1e-3 if ms > 0 else None
 
 
 def spin_s(args) -> float | None:

@@ -64,7 +64,10 @@ OVERRIDES = {
     "motor.encoder_cpr": 512,
 }
 SETS = [f"{k}={v}" for k, v in OVERRIDES.items()]
-NODE_ARGS = [a for s in SETS for a in ("--set", s)] + ["--spin-us", "0"]
+#: both nodes pause over host stalls longer than 2 loop periods (`--max-gap-ms`; the drivers'
+#: default): a loaded host stalls all of UML at once, and a world that runs its physics through
+#: the stall on stale currents (or a controller that sees its feedback stop) is the host's doing
+NODE_ARGS = [a for s in SETS for a in ("--set", s)] + ["--spin-us", "0", "--max-gap-ms", "20"]
 
 DEADLINE_S = 30.0           # any single wait (node start-up inside UML takes a few seconds)
 POLL_S = 0.05               # capture polling interval
