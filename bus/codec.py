@@ -38,7 +38,7 @@ from typing import Any
 import can
 from cantools.database.conversion import IdentityConversion, LinearIntegerConversion
 
-from bus.dbc import database
+from holocart.bus.dbc import database
 
 #: every value FrameError.reason can take
 FRAME_ERROR_REASONS = ("unknown_id", "bad_dlc", "remote", "error_frame", "extended", "fd")

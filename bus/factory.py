@@ -34,7 +34,7 @@ from typing import Any
 
 import can
 
-from firmware.config import MAX_BITRATE, MIN_BITRATE
+from holocart.firmware.config import MAX_BITRATE, MIN_BITRATE
 
 
 class BusError(ValueError):

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 
 from can import BusABC, BusState, CanOperationError, Message
 
-from bus.proxy import BusProxy
+from holocart.bus.proxy import BusProxy
 
 KINDS = ("drop", "delay", "duplicate", "reorder", "corrupt", "error_frame", "bus_off", "error_passive")
 _STATE_KINDS = ("bus_off", "error_passive")

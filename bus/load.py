@@ -18,8 +18,8 @@ from collections.abc import Callable
 
 from can import BusABC, Message
 
-from bus.bits import frame_bits
-from bus.proxy import BusProxy
+from holocart.bus.bits import frame_bits
+from holocart.bus.proxy import BusProxy
 
 
 class LoadMeter(BusProxy):

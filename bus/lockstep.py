@@ -48,7 +48,7 @@ from typing import Any
 
 from can import BusABC, BusState, CanOperationError, Message
 
-from bus.bits import frame_bits
+from holocart.bus.bits import frame_bits
 
 LOG = logging.getLogger(__name__)
 

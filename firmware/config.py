@@ -403,14 +403,14 @@ class RobotConfig(_Model):
 
     def geometry(self):
         """The wheels as firmware.kinematics.WheelGeometry, in config order (slot order)."""
-        from firmware.kinematics import WheelGeometry
+        from holocart.firmware.model.kinematics import WheelGeometry
 
         return [WheelGeometry(x_m=w.position_m[0], y_m=w.position_m[1], beta_rad=w.beta_rad,
                               delta_rad=w.delta_rad, radius_m=w.radius_m) for w in self.wheels]
 
     def kinematics(self):
         """The firmware's kinematic model of this robot."""
-        from firmware.kinematics import Kinematics
+        from holocart.firmware.model.kinematics import Kinematics
 
         return Kinematics(self.geometry())
 
@@ -435,7 +435,7 @@ def check_geometry(wheels: list[WheelConfig]) -> None:
             raise _GeometryError(("wheels", i, "node_id"),
                                  f"duplicate CAN node id {w.node_id} (also wheels[{seen_ids[w.node_id]}])")
         seen_ids[w.node_id] = i
-    from bus.dbc import node_ids
+    from holocart.bus.dbc import node_ids
 
     known = node_ids()
     for i, w in enumerate(wheels):
@@ -453,7 +453,7 @@ def check_geometry(wheels: list[WheelConfig]) -> None:
     if span < 1e-9 or all(abs(d[0] * (w.position_m[1] - p0[1]) - d[1] * (w.position_m[0] - p0[0]))
                           < 1e-9 * span for w in wheels):
         raise _GeometryError(("wheels",), "contact points are collinear: the robot cannot be steered in yaw")
-    from firmware.kinematics import Kinematics, WheelGeometry
+    from holocart.firmware.model.kinematics import Kinematics, WheelGeometry
 
     try:
         kin = Kinematics([WheelGeometry(x_m=w.position_m[0], y_m=w.position_m[1], beta_rad=w.beta_rad,
@@ -892,7 +892,7 @@ def load_robot(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
 def _check_budget(cfg: RobotConfig, source: str, text: str) -> None:
     """Reject a config whose worst-case bus load exceeds 100 % (bus/budget.py computes it)."""
     try:
-        from bus.budget import static_budget
+        from holocart.bus.budget import static_budget
     except ImportError:  # bus layer not built yet
         return
     b = static_budget(cfg)

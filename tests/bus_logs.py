@@ -42,7 +42,7 @@ def recorded() -> dict[str, str]:
 
 
 def main() -> int:
-    from sim.cli import main as holocart
+    from holocart.sim.cli.main import main as holocart
 
     hashes = {}
     for robot in ROBOTS:

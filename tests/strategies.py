@@ -6,7 +6,7 @@ import math
 
 from hypothesis import assume, strategies as st
 
-from firmware.kinematics import Kinematics, WheelGeometry
+from holocart.firmware.model.kinematics import Kinematics, WheelGeometry
 
 DEG = math.pi / 180.0
 

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from firmware.clock import SimClock
-from firmware.config import load_robot
-from sim.bench import Bench
-from sim.scenario import Scenario
+from holocart.firmware.runtime.clock import SimClock
+from holocart.firmware.config import load_robot
+from holocart.sim.bench.bench import Bench
+from holocart.sim.bench.scenario import Scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -117,7 +117,7 @@ def test_real_time_on_the_wall_clock_starts_at_zero_and_runs_or_skips_every_slot
 def test_the_host_survives_a_broken_interface_and_bad_state_frames(cfg):
     import can
 
-    from sim.host import ScenarioHost
+    from holocart.sim.bench.host import ScenarioHost
 
     class Flaky(can.BusABC):
         def __init__(self, frames):

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bus.bits import (crc15, crc15_bits, frame_bits, frame_bits_uncached, frame_bitstring,
+from holocart.bus.bits import (crc15, crc15_bits, frame_bits, frame_bits_uncached, frame_bitstring,
                       stuffed_bounds, unstuffed_bits)
 
 

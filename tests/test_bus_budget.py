@@ -7,9 +7,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from bus.bits import stuffed_bounds
-from bus.budget import WARN_PCT, format_budget, static_budget
-from firmware.config import ConfigError, load_robot
+from holocart.bus.bits import stuffed_bounds
+from holocart.bus.budget import WARN_PCT, format_budget, static_budget
+from holocart.firmware.config import ConfigError, load_robot
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bus.codec import FRAME_ERROR_REASONS, FrameError, protocol
-from bus.dbc import database
+from holocart.bus.codec import FRAME_ERROR_REASONS, FrameError, protocol
+from holocart.bus.dbc import database
 
 PROTO = protocol()
 DB = database()
@@ -285,7 +285,7 @@ def test_valid_frames_classify_as_none():
 
 
 def test_bit_lists_and_the_broadcast_node_are_read_from_dbc_comments():
-    from bus.codec import broadcast_node, comment_bits
+    from holocart.bus.codec import broadcast_node, comment_bits
 
     p = protocol()
     faults = comment_bits(p["ControllerState"].signal("fault").comment)

@@ -9,8 +9,8 @@ import itertools
 import can
 import pytest
 
-from bus import lockstep
-from bus.lockstep import ManualClock
+from holocart.bus import lockstep
+from holocart.bus.lockstep import ManualClock
 
 _names = itertools.count()
 

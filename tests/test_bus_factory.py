@@ -5,10 +5,10 @@ from __future__ import annotations
 import can
 import pytest
 
-from bus import lockstep
-from bus.factory import BusError, open_bus, parse_bus_spec
-from bus.lockstep import LockstepBus, ManualClock
-from firmware.config import BusConfig
+from holocart.bus import lockstep
+from holocart.bus.factory import BusError, open_bus, parse_bus_spec
+from holocart.bus.lockstep import LockstepBus, ManualClock
+from holocart.firmware.config import BusConfig
 
 
 @pytest.fixture(autouse=True)

@@ -5,10 +5,10 @@ from __future__ import annotations
 import can
 import pytest
 
-from bus import lockstep
-from bus.codec import FrameError, protocol
-from bus.faults import Fault, FaultInjector
-from bus.lockstep import LockstepBus, ManualClock
+from holocart.bus import lockstep
+from holocart.bus.codec import FrameError, protocol
+from holocart.bus.faults import Fault, FaultInjector
+from holocart.bus.lockstep import LockstepBus, ManualClock
 
 
 @pytest.fixture(autouse=True)

@@ -5,10 +5,10 @@ from __future__ import annotations
 import can
 import pytest
 
-from bus import lockstep
-from bus.bits import frame_bits
-from bus.load import LoadMeter
-from bus.lockstep import LockstepBus, ManualClock
+from holocart.bus import lockstep
+from holocart.bus.bits import frame_bits
+from holocart.bus.load import LoadMeter
+from holocart.bus.lockstep import LockstepBus, ManualClock
 
 
 @pytest.fixture(autouse=True)

@@ -5,10 +5,10 @@ from __future__ import annotations
 import can
 import pytest
 
-from bus import lockstep
-from bus.bits import frame_bits
-from bus.codec import protocol
-from bus.lockstep import LockstepBus, ManualClock, arbitration_key
+from holocart.bus import lockstep
+from holocart.bus.bits import frame_bits
+from holocart.bus.codec import protocol
+from holocart.bus.lockstep import LockstepBus, ManualClock, arbitration_key
 
 BITRATE = 1_000_000
 

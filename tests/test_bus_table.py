@@ -8,10 +8,10 @@ import sys
 
 import argparse
 
-from bus import table
-from bus.codec import protocol
-from bus.dbc import database
-from bus.table import describe
+from holocart.sim.cli import dbc as table
+from holocart.bus.codec import protocol
+from holocart.bus.dbc import database
+from holocart.sim.cli.dbc import describe
 
 
 def main(argv: list[str]) -> int:
@@ -70,7 +70,7 @@ def test_layout_bits_cover_signals_exactly():
 
 
 def test_holocart_dbc_through_the_cli():
-    proc = subprocess.run([sys.executable, "-m", "sim.cli", "dbc", "-m", "EStop"], capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "holocart.sim.cli.main", "dbc", "-m", "EStop"], capture_output=True,
                           text=True)
     assert proc.returncode == 0, proc.stderr
     assert "0x000  EStop" in proc.stdout

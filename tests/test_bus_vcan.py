@@ -19,8 +19,8 @@ import can
 import pytest
 from vcan_tools import CANDUMP_LINE, can_utils
 
-from bus.codec import protocol
-from bus.dbc import database
+from holocart.bus.codec import protocol
+from holocart.bus.dbc import database
 
 pytestmark = pytest.mark.vcan
 

@@ -17,7 +17,7 @@ KIWI = (ROOT / "configs" / "kiwi3.yaml").read_text()
 def holocart(*args: str) -> subprocess.CompletedProcess:
     # the console script of the Python running the tests, not another holocart on PATH
     exe = Path(sys.executable).with_name("holocart")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "sim.cli"]
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "holocart.sim.cli.main"]
     return subprocess.run(cmd + list(args), capture_output=True, text=True, cwd=ROOT, timeout=120)
 
 
@@ -29,7 +29,7 @@ def test_check_accepts_every_shipped_config(path):
     assert "rank 3, condition number" in out
     assert "top speeds at" in out and "worst direction" in out
     assert "bus budget at" in out
-    from firmware.config import load_robot
+    from holocart.firmware.config import load_robot
 
     for w in load_robot(path).wheels:
         assert w.name in out

@@ -13,8 +13,8 @@ from pathlib import Path
 import can
 import pytest
 
-from bus import lockstep
-from sim.cli import COMMANDS, main
+from holocart.bus import lockstep
+from holocart.sim.cli.main import COMMANDS, main
 
 ROOT = Path(__file__).resolve().parent.parent
 MECANUM = str(ROOT / "configs" / "mecanum4.yaml")
@@ -48,7 +48,7 @@ def refused(capsys, *argv, contains: str) -> str:
 def holocart_command() -> list[str]:
     """The console script of the Python running the tests (not another holocart on PATH)."""
     exe = Path(sys.executable).with_name("holocart")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "sim.cli"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "holocart.sim.cli.main"]
 
 
 def holocart(*args, **kw) -> subprocess.CompletedProcess:

@@ -11,7 +11,7 @@ import cantools
 import can
 import pytest
 
-from sim.cli import main
+from holocart.sim.cli.main import main
 
 ROOT = Path(__file__).resolve().parent.parent
 MECANUM = str(ROOT / "configs" / "mecanum4.yaml")

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import pytest
 
-import firmware.clock as clock_mod
-from firmware.clock import RealClock
-from firmware.scheduler import Scheduler
+import holocart.firmware.runtime.clock as clock_mod
+from holocart.firmware.runtime.clock import RealClock
+from holocart.firmware.runtime.scheduler import Scheduler
 
 
 class FakeMonotonic:
@@ -85,7 +85,7 @@ def _stats(capsys, *extra):
     import json
     from pathlib import Path
 
-    from sim.cli import main
+    from holocart.sim.cli.main import main
 
     cfg = str(Path(__file__).resolve().parents[1] / "configs" / "mecanum4.yaml")
     assert main(["drivers", cfg, "--bus", "virtual:pause-test", "--duration", "0.05", "--stats", *extra]) == 0
@@ -102,7 +102,7 @@ def test_holocart_drivers_pauses_over_stalls_of_five_driver_periods_by_default(c
 def test_a_bad_max_gap_option_is_one_line(capsys):
     from pathlib import Path
 
-    from sim.cli import main
+    from holocart.sim.cli.main import main
 
     cfg = str(Path(__file__).resolve().parents[1] / "configs" / "mecanum4.yaml")
     assert main(["drivers", cfg, "--bus", "virtual:x", "--max-gap-ms", "-1"]) == 2

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from firmware.config import ConfigError, load_robot
+from holocart.firmware.config import ConfigError, load_robot
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 SHIPPED = sorted(CONFIGS.glob("*.yaml"))

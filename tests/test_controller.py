@@ -16,12 +16,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as hst
 
-from bus.codec import protocol
-from firmware.clock import SimClock
-from firmware.config import load_robot
-from firmware.controller import STAGES, MotionController
-from firmware.kinematics import integrate_pose
-from firmware.scheduler import Scheduler
+from holocart.bus.codec import protocol
+from holocart.firmware.runtime.clock import SimClock
+from holocart.firmware.config import load_robot
+from holocart.firmware.controller.node import STAGES, MotionController
+from holocart.firmware.model.kinematics import integrate_pose
+from holocart.firmware.runtime.scheduler import Scheduler
 from fakes import RecordingBus
 
 PROTO = protocol()

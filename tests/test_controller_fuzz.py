@@ -12,11 +12,11 @@ from collections import Counter
 import can
 import pytest
 
-from bus.codec import protocol
-from firmware.clock import SimClock
-from firmware.config import load_robot
-from firmware.controller import MotionController
-from firmware.scheduler import Scheduler
+from holocart.bus.codec import protocol
+from holocart.firmware.runtime.clock import SimClock
+from holocart.firmware.config import load_robot
+from holocart.firmware.controller.node import MotionController
+from holocart.firmware.runtime.scheduler import Scheduler
 from fakes import RecordingBus
 from test_controller import FakeDrivers
 

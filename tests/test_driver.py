@@ -13,9 +13,9 @@ from pathlib import Path
 import can
 import pytest
 
-from bus.codec import protocol
-from firmware.config import load_robot
-from firmware.driver import (CURRENT_SHORTFALL_FRACTION, DRIVEN_HARD_FRACTION, OVERCURRENT_FRACTION, STOP_SETTLE_S,
+from holocart.bus.codec import protocol
+from holocart.firmware.config import load_robot
+from holocart.firmware.driver.node import (CURRENT_SHORTFALL_FRACTION, DRIVEN_HARD_FRACTION, OVERCURRENT_FRACTION, STOP_SETTLE_S,
                              MotorDriver, parse_error_bits)
 from fakes import ExactWheel, FirstOrderMotor, RecordingBus
 

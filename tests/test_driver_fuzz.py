@@ -21,7 +21,7 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
 
-from bus.codec import protocol
+from holocart.bus.codec import protocol
 from fakes import FirstOrderMotor
 from test_driver import BROADCAST, DT, Rig, config
 

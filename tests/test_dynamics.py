@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from hypothesis import assume, given, strategies as st
 
-from firmware.dynamics import Dynamics, default_yaw_inertia, inertial_accel
-from firmware.kinematics import Kinematics, WheelGeometry, integrate_pose, rotate_to_body
+from holocart.firmware.model.dynamics import Dynamics, default_yaw_inertia, inertial_accel
+from holocart.firmware.model.kinematics import Kinematics, WheelGeometry, integrate_pose, rotate_to_body
 
 from strategies import DEG, fl, geometries, good
 G = 9.80665

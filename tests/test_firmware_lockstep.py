@@ -14,13 +14,13 @@ from pathlib import Path
 import can
 import pytest
 
-from bus.codec import protocol
-from firmware.clock import SimClock
-from firmware.config import load_robot
-from firmware.controller import MotionController
-from firmware.driver import MotorDriver
-from firmware.kinematics import integrate_pose
-from firmware.scheduler import Scheduler
+from holocart.bus.codec import protocol
+from holocart.firmware.runtime.clock import SimClock
+from holocart.firmware.config import load_robot
+from holocart.firmware.controller.node import MotionController
+from holocart.firmware.driver.node import MotorDriver
+from holocart.firmware.model.kinematics import integrate_pose
+from holocart.firmware.runtime.scheduler import Scheduler
 from fakes import FirstOrderMotor
 
 PROTO = protocol()

@@ -2,7 +2,7 @@
 
 Every numeric field of every shipped config and scenario gets NaN and infinities (and, for the
 reference config, numbers far out of any physical range), through `holocart check` and
-`holocart run --duration 0.2`, in-process (sim.cli.main, hundreds of cases) and a handful as the
+`holocart run --duration 0.2`, in-process (holocart.sim.cli.main.main, hundreds of cases) and a handful as the
 installed console script. Then encodings, nesting, alias bombs and `--set` oddities. "Refused"
 means: exit 2, nothing on stdout, exactly one line on stderr naming the file, the line and the
 field, and no output folder created.
@@ -19,9 +19,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-import firmware.config as config
-from firmware.config import ConfigError, format_loc, load_robot, read_yaml
-from sim.cli import main
+import holocart.firmware.config as config
+from holocart.firmware.config import ConfigError, format_loc, load_robot, read_yaml
+from holocart.sim.cli.main import main
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = sorted((ROOT / "configs").glob("*.yaml"))
@@ -73,7 +73,7 @@ def assert_refused(code: int, out: str, err: str, prefix: str) -> str:
 def holocart_command() -> list[str]:
     """The console script of the Python running the tests (not another holocart on PATH)."""
     exe = Path(sys.executable).with_name("holocart")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "sim.cli"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "holocart.sim.cli.main"]
 
 
 def _limit_memory() -> None:  # a regression must fail the test, not exhaust the machine

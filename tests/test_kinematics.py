@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import assume, given, settings, strategies as st
 
-from firmware.kinematics import (
+from holocart.firmware.model.kinematics import (
     Kinematics,
     WheelGeometry,
     integrate_pose,

@@ -39,10 +39,10 @@ from pathlib import Path
 import pytest
 from vcan_tools import CANDUMP_LINE, can_utils
 
-from bus.codec import protocol
-from firmware.config import load_robot
-from bus.codec import broadcast_node, comment_bits
-from firmware.driver import parse_error_bits
+from holocart.bus.codec import protocol
+from holocart.firmware.config import load_robot
+from holocart.bus.codec import broadcast_node, comment_bits
+from holocart.firmware.driver.node import parse_error_bits
 
 pytestmark = pytest.mark.vcan
 
@@ -116,7 +116,7 @@ def _holocart() -> list[str]:
     if here.exists():
         return [str(here)]
     found = shutil.which("holocart")
-    return [found] if found else [sys.executable, "-m", "sim.cli"]
+    return [found] if found else [sys.executable, "-m", "holocart.sim.cli.main"]
 
 
 def cansend_arg(name: str, **values) -> str:

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from firmware.config import load_robot
-from sim.arena import FrictionMap, point_in_polygon
-from sim.plant import GRAVITY, Plant, with_plant
+from holocart.firmware.config import load_robot
+from holocart.sim.plant.arena import FrictionMap, point_in_polygon
+from holocart.sim.plant.plant import GRAVITY, Plant, with_plant
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 FRONT_M = 0.26  # mecanum4 footprint reaches x = +0.26

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware.config import load_robot
-from sim.plant import Plant, with_plant
+from holocart.firmware.config import load_robot
+from holocart.sim.plant.plant import Plant, with_plant
 
 G = 9.80665
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"

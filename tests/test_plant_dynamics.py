@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware.config import load_robot
-from firmware.dynamics import Dynamics, inertial_accel
-from sim.plant import Plant
+from holocart.firmware.config import load_robot
+from holocart.firmware.model.dynamics import Dynamics, inertial_accel
+from holocart.sim.plant.plant import Plant
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 TICK_S = 0.001

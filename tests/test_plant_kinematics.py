@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware.config import load_robot
-from sim.plant import Plant
+from holocart.firmware.config import load_robot
+from holocart.sim.plant.plant import Plant
 
 CONFIGS = sorted(str(p) for p in (Path(__file__).resolve().parents[1] / "configs").glob("*.yaml"))
 SETTLE_S = 0.4

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from sim.plant_bench import bench_plant_step
+from holocart.sim.perf.plant_bench import bench_plant_step
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 

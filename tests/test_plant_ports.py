@@ -8,11 +8,11 @@ from pathlib import Path
 
 import pytest
 
-from firmware.config import load_robot
-from firmware.port import MotorPort
-from sim.encoder import Encoder
-from sim.motor import DCMotor
-from sim.plant import Plant, with_plant
+from holocart.firmware.config import load_robot
+from holocart.firmware.runtime.port import MotorPort
+from holocart.sim.plant.encoder import Encoder
+from holocart.sim.plant.motor import DCMotor
+from holocart.sim.plant.plant import Plant, with_plant
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 G = 9.80665

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import sim.contact
-from firmware.config import load_robot
-from sim.plant import Plant
+import holocart.sim.plant.contact
+from holocart.firmware.config import load_robot
+from holocart.sim.plant.plant import Plant
 
 CONFIGS = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml"))
 
@@ -74,8 +74,8 @@ def test_prescribed_speed_solver_handles_inconsistent_wheels():
 
 def test_plant_still_conserves_energy_on_the_gauss_seidel_fallback(monkeypatch):
     """Force every saturated solve onto the sequential-impulse path: still dissipative."""
-    monkeypatch.setattr(sim.contact, "ACTIVE_SET_PASSES", 0)
-    from sim.plant import with_plant
+    monkeypatch.setattr(holocart.sim.plant.contact, "ACTIVE_SET_PASSES", 0)
+    from holocart.sim.plant.plant import with_plant
 
     cfg = with_plant(load_robot(CONFIGS[0]), rolling_resistance_m=0.0, bearing_friction_nm=0.0,
                      arena={"size_m": None})

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from firmware.config import load_robot
-from sim.plant import Plant, with_plant
+from holocart.firmware.config import load_robot
+from holocart.sim.plant.plant import Plant, with_plant
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 TICK_S = 0.001

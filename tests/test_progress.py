@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from firmware.clock import SimClock
-from firmware.scheduler import Scheduler
-from sim.cli import main
-from sim.progress import LoopWatch, RunProgress
+from holocart.firmware.runtime.clock import SimClock
+from holocart.firmware.runtime.scheduler import Scheduler
+from holocart.sim.cli.main import main
+from holocart.sim.bench.progress import LoopWatch, RunProgress
 
 ROOT = Path(__file__).resolve().parent.parent
 MECANUM = str(ROOT / "configs" / "mecanum4.yaml")
@@ -54,7 +54,7 @@ SHORT = "name: p\nphases:\n  - {name: forward, for_s: 0.3, twist: [0.2, 0, 0]}\n
 def _run_on_a_pty(argv) -> tuple[int, str]:
     """Run holocart with stderr on a pseudo-terminal; returns (exit code, what the terminal got)."""
     master, slave = pty.openpty()
-    p = subprocess.Popen([sys.executable, "-m", "sim.cli", *argv], cwd=ROOT, stdin=subprocess.DEVNULL,
+    p = subprocess.Popen([sys.executable, "-m", "holocart.sim.cli.main", *argv], cwd=ROOT, stdin=subprocess.DEVNULL,
                          stdout=subprocess.DEVNULL, stderr=slave)
     os.close(slave)
     got = b""
@@ -78,7 +78,7 @@ def test_run_shows_progress_on_a_terminal_and_nothing_extra_when_piped(tmp_path,
     code, tty = _run_on_a_pty(argv + ["--out", str(tmp_path / "a")])
     assert code == 0
     assert "\r[" in tty and "0.60/0.60 s" in tty and "left" in tty and "× real time" in tty
-    piped = subprocess.run([sys.executable, "-m", "sim.cli", *argv, "--out", str(tmp_path / "b")], cwd=ROOT,
+    piped = subprocess.run([sys.executable, "-m", "holocart.sim.cli.main", *argv, "--out", str(tmp_path / "b")], cwd=ROOT,
                            capture_output=True, text=True, timeout=120)
     assert piped.returncode == 0
     # (a real-time run on a busy machine may log a FAULT there: that is the firmware's, not progress)
@@ -134,8 +134,8 @@ class _Clock(SimClock):
 
 
 def test_the_controller_command_warns_live_when_its_loop_falls_behind(monkeypatch, capsys):
-    import sim.cmd_nodes as nodes
-    from firmware.controller import MotionController
+    import holocart.sim.cli.nodes as nodes
+    from holocart.firmware.controller.node import MotionController
 
     clock = _Clock()
     monkeypatch.setattr(nodes, "_clock", lambda args: clock)

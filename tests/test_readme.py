@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from bus.codec import protocol
+from holocart.bus.codec import protocol
 
 ROOT = Path(__file__).resolve().parent.parent
 README = (ROOT / "README.md").read_text()
@@ -27,7 +27,7 @@ def test_quick_start_is_two_commands_and_ci_runs_the_test_one():
 
 
 def test_the_frame_table_in_the_readme_is_what_holocart_dbc_prints():
-    out = subprocess.run([sys.executable, "-m", "sim.cli", "dbc"], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-m", "holocart.sim.cli.main", "dbc"], capture_output=True, text=True,
                          cwd=ROOT, timeout=120).stdout
     printed = {l.rstrip() for l in out.splitlines()}
     block = next(b for b in _blocks("text") if "TwistCommand" in b and "0x000" in b)

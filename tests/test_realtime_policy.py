@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from firmware.realtime import RealtimeOptions, parse_cpus, policy
-from sim.cli import main
+from holocart.firmware.runtime.realtime import RealtimeOptions, parse_cpus, policy
+from holocart.sim.cli.main import main
 
 ROOT = Path(__file__).resolve().parent.parent
 MECANUM = str(ROOT / "configs" / "mecanum4.yaml")
@@ -101,13 +101,13 @@ def test_memory_is_locked_when_permitted_and_unlocked_after():
 
 
 def test_a_realtime_bench_run_reports_its_policy_and_runs_without_collections(monkeypatch):
-    from firmware.config import load_robot
-    from sim.bench import Bench
-    from sim.scenario import Scenario
+    from holocart.firmware.config import load_robot
+    from holocart.sim.bench.bench import Bench
+    from holocart.sim.bench.scenario import Scenario
 
     cfg = load_robot(MECANUM)
     sc = Scenario.model_validate({"name": "rt", "phases": [{"name": "idle", "for_s": 0.35}]})
-    from firmware.scheduler import Scheduler
+    from holocart.firmware.runtime.scheduler import Scheduler
 
     seen, during = [], {}
     run_until = Scheduler.run_until
@@ -167,7 +167,7 @@ def test_a_polling_clock_never_sleeps_and_still_keeps_the_grid(monkeypatch):
     import math
     import time as _time
 
-    from firmware.clock import RealClock
+    from holocart.firmware.runtime.clock import RealClock
 
     slept = []
     monkeypatch.setattr(_time, "sleep", lambda s: slept.append(s))
@@ -181,7 +181,7 @@ def test_a_polling_clock_never_sleeps_and_still_keeps_the_grid(monkeypatch):
 
 
 def test_sched_fifo_with_polling_warns_about_rt_throttling(monkeypatch):
-    import firmware.realtime as rt
+    import holocart.firmware.runtime.realtime as rt
 
     calls = []
     monkeypatch.setattr(os, "sched_setscheduler", lambda *a: calls.append(a), raising=False)
@@ -203,7 +203,7 @@ def test_poll_is_on_the_command_line_and_spin_us_overrides_it():
     import argparse
     import math
 
-    from sim import rt_args
+    from holocart.sim.cli import rt_args
 
     p = argparse.ArgumentParser()
     rt_args.add_arguments(p, poll_default=True)

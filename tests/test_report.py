@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware.config import load_robot
-from sim.bench import Bench
-from sim.cmd_run import build_summary, report_inputs
-from sim.report import EVENT_COLOUR, figure
-from sim.scenario import demo, load_scenario
+from holocart.firmware.config import load_robot
+from holocart.sim.bench.bench import Bench
+from holocart.sim.cli.run import build_summary, report_inputs
+from holocart.sim.bench.report import EVENT_COLOUR, figure
+from holocart.sim.bench.scenario import demo, load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -122,7 +122,7 @@ def test_a_silent_wheel_says_why_its_line_stops(silent_fig):
 
 
 def test_matplotlib_is_imported_only_to_draw():
-    code = ("import sys, sim.cli, sim.cmd_run, sim.report, sim.bench; "
-            "sim.cli.build_parser(); print('matplotlib' in sys.modules)")
+    code = ("import sys, holocart.sim.cli.main, holocart.sim.cli.run, holocart.sim.bench.report, "
+            "holocart.sim.bench.bench; holocart.sim.cli.main.build_parser(); print('matplotlib' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr

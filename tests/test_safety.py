@@ -19,8 +19,8 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
 
-from bus.codec import protocol
-from sim.cli import main
+from holocart.bus.codec import protocol
+from holocart.sim.cli.main import main
 from test_controller import CFG as CTL_CFG
 from test_controller import Rig as CtlRig
 from test_controller import _open_buses
@@ -231,7 +231,7 @@ def test_one_rogue_out_of_range_setpoint_brakes_the_robot_instead_of_letting_it_
 
 def test_hardware_faults_always_coast():
     with pytest.raises(Exception, match="stop_mode.hardware"):
-        from firmware.config import validate, RobotConfig
+        from holocart.firmware.config import validate, RobotConfig
         data = DRV_CFG.model_dump()
         data["drivers"]["stop_mode"]["hardware"] = "ramp"
         validate(RobotConfig, data, "robot.yaml")
@@ -396,7 +396,7 @@ def test_a_gap_shorter_than_the_limit_is_only_a_late_tick(make_rig):
 
 
 def test_the_gap_limit_follows_the_counter_width_and_the_top_speed():
-    from firmware.driver import GAP_SPEED_MARGIN
+    from holocart.firmware.driver.node import GAP_SPEED_MARGIN
 
     rig = DrvRig()
     m = DRV_CFG.wheel_motor(0)
@@ -433,7 +433,7 @@ def test_a_driver_error_that_persists_after_the_activation_still_faults_the_cont
 def test_once_a_stop_ramp_holds_zero_the_integrator_lets_go(make_rig):
     """Wound up while each wheel ramped from its own speed, a held integrator would keep torques
     that kick the robot when the drivers let go one by one (hex6 after an e-stop)."""
-    from firmware.driver import INTEGRATOR_BLEED_S
+    from holocart.firmware.driver.node import INTEGRATOR_BLEED_S
 
     rig = make_rig()
     rig.motor.load_nm = 0.3                      # a steady load: the integrator carries it

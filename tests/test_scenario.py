@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from firmware.config import ConfigError, load_robot
-from sim.cli import main
-from sim.scenario import ROLES, Scenario, load_scenario, role_slot, twist_warnings, wheel_slot
+from holocart.firmware.config import ConfigError, load_robot
+from holocart.sim.cli.main import main
+from holocart.sim.bench.scenario import ROLES, Scenario, load_scenario, role_slot, twist_warnings, wheel_slot
 
 ROOT = Path(__file__).resolve().parent.parent
 MECANUM = str(ROOT / "configs" / "mecanum4.yaml")
@@ -134,7 +134,7 @@ def test_wheels_others_leaves_out_the_wheel_of_its_event():
 def test_wheels_others_is_judged_without_that_wheel():
     import numpy as np
 
-    from sim import metrics
+    from holocart.sim.bench import metrics
 
     sc = Scenario.model_validate({"name": "x", "phases": [{"name": "a", "for_s": 2.0}],
                                   "events": [{"at_s": 0.5, "do": "driver_reset", "wheel": 2}],

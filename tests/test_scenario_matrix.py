@@ -8,7 +8,7 @@ import json
 import pytest
 
 from bus_logs import DEMO, ROBOTS, SCENARIOS, key, log_hash, recorded, run_args
-from sim.cli import main
+from holocart.sim.cli.main import main
 
 RECORDED = recorded()
 

@@ -8,8 +8,8 @@ import time
 
 import pytest
 
-from firmware.clock import DEFAULT_SPIN_S, RealClock, SimClock, measure_lateness, to_ns
-from firmware.scheduler import Scheduler
+from holocart.firmware.runtime.clock import DEFAULT_SPIN_S, RealClock, SimClock, measure_lateness, to_ns
+from holocart.firmware.runtime.scheduler import Scheduler
 
 
 # --- clocks ----------------------------------------------------------------------------------------

@@ -34,10 +34,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware.config import load_robot
-from sim.bench import Bench
-from sim.plant import GRAVITY, with_plant
-from sim.scenario import Scenario
+from holocart.firmware.config import load_robot
+from holocart.sim.bench.bench import Bench
+from holocart.sim.plant.plant import GRAVITY, with_plant
+from holocart.sim.bench.scenario import Scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 MU = 0.2

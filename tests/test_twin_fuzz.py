@@ -19,9 +19,9 @@ import can
 import cantools
 import pytest
 
-from firmware.config import load_robot
-from firmware.controller import MotionController
-from firmware.driver import MotorDriver
+from holocart.firmware.config import load_robot
+from holocart.firmware.controller.node import MotionController
+from holocart.firmware.driver.node import MotorDriver
 from fakes import FirstOrderMotor, RecordingBus
 from test_controller import FakeDrivers
 

@@ -14,7 +14,7 @@ import json
 import sys
 from typing import Any
 
-from bus.bits import stuffed_bounds
+from holocart.bus.bits import stuffed_bounds
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -138,8 +138,8 @@ def format_table(msgs: list[dict], layout: bool = False, comments: bool = False,
 
 
 def run(args: argparse.Namespace) -> int:
-    from bus.codec import protocol
-    from bus.dbc import DBC_PATH
+    from holocart.bus.codec import protocol
+    from holocart.bus.dbc import DBC_PATH
 
     path = getattr(args, "dbc", None)
     try:

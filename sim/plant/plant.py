@@ -54,10 +54,10 @@ from typing import Sequence
 import numpy as np
 import pymunk
 
-from sim.arena import FrictionMap, build_arena
-from sim.contact import ContactSolver
-from sim.encoder import Encoder
-from sim.motor import DCMotor
+from holocart.sim.plant.arena import FrictionMap, build_arena
+from holocart.sim.plant.contact import ContactSolver
+from holocart.sim.plant.encoder import Encoder
+from holocart.sim.plant.motor import DCMotor
 
 __all__ = ["Plant", "Truth", "WheelPort", "GRAVITY", "COUNTER_BITS", "with_plant"]
 

@@ -19,8 +19,8 @@ __all__ = ["bench_plant_step"]
 def bench_plant_step(cfg_path: str | Path, n: int = 20000, *, substeps: int = 1,
                      warmup: int = 500, slipping: bool = False, seed: int = 0) -> dict:
     """Time n plant steps; returns median / p99 / mean in microseconds and context."""
-    from firmware.config import load_robot
-    from sim.plant import Plant
+    from holocart.firmware.config import load_robot
+    from holocart.sim.plant.plant import Plant
 
     cfg = load_robot(cfg_path)
     plant = Plant(cfg, seed=seed, substeps=substeps)

@@ -45,7 +45,7 @@ def _random_values(codec, rnd: random.Random) -> tuple:
 def codec_bench(names: Sequence[str] | None = None, n: int = 5000, repeat: int = 5,
                 seed: int = 1) -> list[dict[str, Any]]:
     """Per message kind (first message of each kind unless names given): µs per encode+decode."""
-    from bus.codec import protocol
+    from holocart.bus.codec import protocol
 
     proto = protocol()
     if names is None:
@@ -87,9 +87,9 @@ def codec_bench(names: Sequence[str] | None = None, n: int = 5000, repeat: int =
 
 def bus_bench(n: int = 20000, repeat: int = 5, seed: int = 2) -> dict[str, float]:
     """µs per send+recv pair: lockstep (new payloads, repeated payload) vs virtual."""
-    from bus import lockstep
-    from bus.codec import protocol
-    from bus.lockstep import ManualClock
+    from holocart.bus import lockstep
+    from holocart.bus.codec import protocol
+    from holocart.bus.lockstep import ManualClock
 
     c = protocol()["DriverFeedback_1"]
     rnd = random.Random(seed)
@@ -136,7 +136,7 @@ def bus_bench(n: int = 20000, repeat: int = 5, seed: int = 2) -> dict[str, float
 
 def bits_bench(n: int = 20000, repeat: int = 5, seed: int = 3) -> dict[str, float]:
     """µs per frame_bits call for 8-byte frames: a payload seen before, and a fresh one."""
-    from bus.bits import clear_cache, frame_bits, frame_bits_uncached
+    from holocart.bus.bits import clear_cache, frame_bits, frame_bits_uncached
 
     rnd = random.Random(seed)
     payloads = [rnd.randbytes(8) for _ in range(n)]

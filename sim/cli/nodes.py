@@ -22,10 +22,10 @@ import math
 import signal
 import sys
 
-from firmware.config import ConfigError, load_robot
-from firmware.realtime import policy
-from sim import rt_args
-from sim.progress import LoopWatch
+from holocart.firmware.config import ConfigError, load_robot
+from holocart.firmware.runtime.realtime import policy
+from holocart.sim.cli import rt_args
+from holocart.sim.bench.progress import LoopWatch
 
 
 BUS_HELP = ("bus spec, e.g. socketcan:vcan0 (default: python-can's configuration, CAN_INTERFACE / "
@@ -66,7 +66,7 @@ def _choose(bus_cfg, args, name: str):
     """The bus this command opens (--bus > python-can config > robot config), refused in one line
     if it cannot reach another process: the lockstep bus lives on a simulated clock inside one
     process. python-can's virtual bus is allowed (tests, demos) with a one-line note."""
-    from bus.factory import resolve_bus
+    from holocart.bus.factory import resolve_bus
 
     choice = resolve_bus(bus_cfg, args.bus, python_can=True)
     if choice.interface == "lockstep":
@@ -84,7 +84,7 @@ def _note_in_process(choice, name: str) -> None:
 
 
 def _open(choice, args):
-    from bus.factory import open_choice
+    from holocart.bus.factory import open_choice
 
     with _quiet_python_can(args):
         return open_choice(choice)
@@ -162,7 +162,7 @@ STALL_PERIODS = 5
 def _clock(args, default_gap_s: float | None = None):
     """The wall clock of a node command: its spin, and whether it pauses over host stalls
     (--max-gap-ms; `default_gap_s` when not given, 0 = never)."""
-    from firmware.clock import DEFAULT_SPIN_S, RealClock
+    from holocart.firmware.runtime.clock import DEFAULT_SPIN_S, RealClock
 
     spin = rt_args.spin_s(args)
     rt_args.options(args)  # bad options fail before a bus is opened
@@ -179,8 +179,8 @@ class controller:
 
     @staticmethod
     def run(args) -> int:
-        from firmware.controller import MotionController
-        from firmware.scheduler import Scheduler
+        from holocart.firmware.controller.node import MotionController
+        from holocart.firmware.runtime.scheduler import Scheduler
 
         cfg = load_robot(args.config, args.set)
         clock = _clock(args)  # bad options fail before the bus is opened
@@ -211,9 +211,9 @@ class drivers:
 
     @staticmethod
     def run(args) -> int:
-        from firmware.driver import MotorDriver
-        from firmware.scheduler import Scheduler
-        from sim.plant import Plant
+        from holocart.firmware.driver.node import MotorDriver
+        from holocart.firmware.runtime.scheduler import Scheduler
+        from holocart.sim.plant.plant import Plant
 
         cfg = load_robot(args.config, args.set)
         # the emulated world (plant and drivers) pauses over host stalls longer than a few
@@ -260,14 +260,14 @@ class drivers:
 def _host_choice(args, name: str):
     """(bus choice, default command rate) of a host command: --bus > python-can config > --config's
     bus section. Nothing is opened yet."""
-    from firmware.config import BusConfig
+    from holocart.firmware.config import BusConfig
 
     cfg_bus, rate = BusConfig(), BusConfig().protocol.command_rate_hz
     if args.config:
         cfg = load_robot(args.config)
         cfg_bus, rate = cfg.bus, cfg.bus.protocol.command_rate_hz
     if not args.bus and not args.config:
-        from bus.factory import python_can_config
+        from holocart.bus.factory import python_can_config
 
         if not python_can_config():
             raise ConfigError("no bus: give --bus SPEC (e.g. socketcan:vcan0) or --config CONFIG, or name one "
@@ -289,8 +289,8 @@ def _host_args(p) -> None:
 def max_twist_rate(bitrate: int) -> float:
     """TwistCommand frames per second the bus can carry at all (every frame at its worst-case
     stuffed length, bus.bits), at `bitrate` bit/s."""
-    from bus.bits import stuffed_bounds
-    from bus.codec import protocol
+    from holocart.bus.bits import stuffed_bounds
+    from holocart.bus.codec import protocol
 
     return bitrate / stuffed_bounds(protocol()["TwistCommand"].length)[1]
 
@@ -312,8 +312,8 @@ class twist:
 
     @staticmethod
     def run(args) -> int:
-        from firmware.clock import RealClock
-        from sim.host import TwistSender
+        from holocart.firmware.runtime.clock import RealClock
+        from holocart.sim.bench.host import TwistSender
 
         for name in ("vx", "vy", "wz"):
             if not math.isfinite(getattr(args, name)):
@@ -367,7 +367,7 @@ class estop:
 
     @staticmethod
     def run(args) -> int:
-        from sim.host import TwistSender
+        from holocart.sim.bench.host import TwistSender
 
         choice, _ = _host_choice(args, "estop")
         bus = _open_host(choice, args, "estop")
@@ -389,7 +389,7 @@ class reset:
 
     @staticmethod
     def run(args) -> int:
-        from sim.host import TwistSender
+        from holocart.sim.bench.host import TwistSender
 
         choice, _ = _host_choice(args, "reset")
         bus = _open_host(choice, args, "reset")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import math
 
-from firmware.config import ConfigError
-from firmware.realtime import RealtimeOptions, parse_cpus
+from holocart.firmware.config import ConfigError
+from holocart.firmware.runtime.realtime import RealtimeOptions, parse_cpus
 
 
 def add_arguments(p, *, priority_default: int = 0, lock_default: bool = False, poll_default: bool = False,

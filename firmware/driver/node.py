@@ -106,8 +106,8 @@ from typing import NamedTuple
 
 import can
 
-from bus.codec import broadcast_node, comment_bits
-from firmware.node import Node, Periodic
+from holocart.bus.codec import broadcast_node, comment_bits
+from holocart.firmware.runtime.node import Node, Periodic
 
 log = logging.getLogger(__name__)
 

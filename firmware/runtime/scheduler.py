@@ -38,7 +38,7 @@ import time
 from array import array
 from typing import Callable
 
-from .clock import Clock, to_ns
+from holocart.firmware.runtime.clock import Clock, to_ns
 
 log = logging.getLogger(__name__)
 

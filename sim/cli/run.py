@@ -23,11 +23,12 @@ from pathlib import Path
 
 import can
 
-from firmware.clock import DEFAULT_SPIN_S, RealClock
-from firmware.config import ConfigError, load_robot
-from sim import metrics, rt_args
-from sim.progress import RunProgress
-from sim.scenario import demo, load_scenario, resolved_roles
+from holocart.firmware.runtime.clock import DEFAULT_SPIN_S, RealClock
+from holocart.firmware.config import ConfigError, load_robot
+from holocart.sim.bench import metrics
+from holocart.sim.cli import rt_args
+from holocart.sim.bench.progress import RunProgress
+from holocart.sim.bench.scenario import demo, load_scenario, resolved_roles
 
 
 def add_arguments(p) -> None:
@@ -172,7 +173,7 @@ def summary_table(summary: dict) -> str:
 
 
 def build_summary(cfg, scenario, result, args_seed: int, mode: str) -> dict:
-    from bus.codec import protocol
+    from holocart.bus.codec import protocol
 
     tel = result.telemetry
     phases = metrics.phase_table(tel, scenario, result.start_pose)
@@ -237,15 +238,15 @@ def write_outputs(out: Path, cfg, scenario, result, summary: dict, log_name: str
                                                              for j in range(len(names))])
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     if plot and len(tel["t"]):
-        from sim.report import draw
+        from holocart.sim.bench.report import draw
 
         draw(path=out / "report.png", **report_inputs(cfg, scenario, result, summary))
 
 
 def report_inputs(cfg, scenario, result, summary: dict) -> dict:
     """What sim.report draws for this run (keyword arguments of `figure` / `draw`)."""
-    from bus.codec import protocol
-    from sim.report import events_for_report
+    from holocart.bus.codec import protocol
+    from holocart.sim.bench.report import events_for_report
 
     tel = result.telemetry
     names = [w.name for w in cfg.wheels]
@@ -279,9 +280,9 @@ def _beyond_duration(scenario, end_s: float) -> str | None:
 
 
 def run(args) -> int:
-    from sim.bench import Bench
+    from holocart.sim.bench.bench import Bench
 
-    from bus.factory import resolve_bus
+    from holocart.bus.factory import resolve_bus
 
     cfg = load_robot(args.config, args.set)
     warnings: list[str] = []

@@ -13,8 +13,8 @@ import logging
 
 import can
 
-from bus.codec import protocol
-from sim.scenario import Scenario
+from holocart.bus.codec import protocol
+from holocart.sim.bench.scenario import Scenario
 
 log = logging.getLogger(__name__)
 

@@ -40,7 +40,7 @@ def events_for_report(scenario, wheel_names: list[str], slots: list | None,
     """The scenario's events as the report draws them: time, end (or None), kind, label, wheel,
     and `mute`: the slots whose feedback the event stops (a silent driver; every frame of a
     driver's DriverFeedback dropped), for which the controller only holds the last value."""
-    from bus.codec import protocol
+    from holocart.bus.codec import protocol
 
     slots = slots or [None] * len(scenario.events)
     feedback = {}

@@ -11,7 +11,7 @@ import dataclasses
 import json
 import math
 
-from firmware.config import RobotConfig, load_robot
+from holocart.firmware.config import RobotConfig, load_robot
 
 
 def add_arguments(p) -> None:
@@ -23,7 +23,7 @@ def add_arguments(p) -> None:
 
 def report(cfg: RobotConfig) -> dict:
     """Everything `check` prints, as plain data."""
-    from bus.budget import static_budget
+    from holocart.bus.budget import static_budget
 
     kin = cfg.kinematics()
     limit = cfg.controller.max_wheel_speed_rad_s
@@ -93,7 +93,7 @@ def format_report(r: dict, budget_text: str) -> str:
 
 
 def run(args) -> int:
-    from bus.budget import format_budget, static_budget
+    from holocart.bus.budget import format_budget, static_budget
 
     cfg = load_robot(args.config, args.set)
     r = report(cfg)

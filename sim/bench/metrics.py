@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from sim.scenario import Expectation, Scenario
+from holocart.sim.bench.scenario import Expectation, Scenario
 
 
 def _rot(vx, vy, psi):

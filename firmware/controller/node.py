@@ -76,10 +76,10 @@ from functools import partial
 
 import can
 
-from bus.codec import broadcast_node, comment_bits
-from firmware.dynamics import Dynamics, inertial_accel
-from firmware.kinematics import integrate_pose, limit_acceleration
-from firmware.node import Node, Periodic
+from holocart.bus.codec import broadcast_node, comment_bits
+from holocart.firmware.model.dynamics import Dynamics, inertial_accel
+from holocart.firmware.model.kinematics import integrate_pose, limit_acceleration
+from holocart.firmware.runtime.node import Node, Periodic
 
 log = logging.getLogger(__name__)
 

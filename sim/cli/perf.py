@@ -28,9 +28,9 @@ import statistics
 import time
 from pathlib import Path
 
-from sim import rt_args
+from holocart.sim.cli import rt_args
 
-CONFIG = Path(__file__).resolve().parent.parent / "configs" / "mecanum4.yaml"
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "mecanum4.yaml"
 
 
 def add_arguments(p) -> None:
@@ -60,8 +60,8 @@ def _cpu_name() -> str:
 
 
 def lockstep(cfg, seconds: float, repeat: int) -> dict:
-    from sim.bench import Bench
-    from sim.scenario import demo
+    from holocart.sim.bench.bench import Bench
+    from holocart.sim.bench.scenario import demo
 
     out = {}
     for iface in ("lockstep", "virtual"):
@@ -86,8 +86,8 @@ def _loop_figures(stats: dict, seconds: float, wall: float, cpu: float) -> dict:
 
 def realtime(cfg, seconds: float, rt, spin_s) -> dict:
     """The whole robot on the wall clock (the bench applies the host policy `rt` itself)."""
-    from sim.bench import Bench
-    from sim.scenario import demo
+    from holocart.sim.bench.bench import Bench
+    from holocart.sim.bench.scenario import demo
 
     t0, c0 = time.perf_counter(), time.process_time()
     r = Bench(cfg, demo(), duration_s=seconds, realtime=True, rt=rt, spin_s=spin_s).run()
@@ -100,9 +100,9 @@ def realtime(cfg, seconds: float, rt, spin_s) -> dict:
 
 def _alone(seconds: float, rt, spin_s, add_task) -> dict:
     """One task on a real-time scheduler under the host policy: its loop figures."""
-    from firmware.clock import RealClock
-    from firmware.realtime import policy
-    from firmware.scheduler import Scheduler
+    from holocart.firmware.runtime.clock import RealClock
+    from holocart.firmware.runtime.realtime import policy
+    from holocart.firmware.runtime.scheduler import Scheduler
 
     with policy(rt) as granted:
         sched = Scheduler(RealClock() if spin_s is None else RealClock(spin_s=spin_s))
@@ -120,7 +120,7 @@ def controller_alone(cfg, seconds: float, rt, spin_s) -> dict:
     no drivers: it stays INACTIVE and still runs its whole tick, sending zero setpoints)."""
     import can
 
-    from firmware.controller import MotionController
+    from holocart.firmware.controller.node import MotionController
 
     bus = can.Bus(interface="virtual", channel="holocart-perf-controller")
     try:
@@ -151,9 +151,9 @@ def _rt_options(args):
 
 
 def measure(args) -> dict:
-    from bus.bench import bus_bench, codec_bench
-    from firmware.config import ConfigError, load_robot
-    from sim.plant_bench import bench_plant_step
+    from holocart.sim.perf.bus_bench import bus_bench, codec_bench
+    from holocart.firmware.config import ConfigError, load_robot
+    from holocart.sim.perf.plant_bench import bench_plant_step
 
     cfg = load_robot(args.config)
     rt, spin = _rt_options(args), rt_args.spin_s(args)  # bad options fail before measuring
@@ -233,7 +233,7 @@ def format_results(r: dict) -> str:
 
 
 def _describe(pol: dict) -> str:
-    from firmware.realtime import Applied
+    from holocart.firmware.runtime.realtime import Applied
 
     if not pol:
         return "?"

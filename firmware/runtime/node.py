@@ -13,7 +13,7 @@ from typing import Callable
 
 import can
 
-from bus.codec import protocol
+from holocart.bus.codec import protocol
 
 log = logging.getLogger(__name__)
 

@@ -15,7 +15,7 @@ from typing import Annotated, Literal, Union
 
 from pydantic import Field, field_validator, model_validator
 
-from firmware.config import Bounded, ConfigError, _FieldError, _line_map, _Model, read_yaml, validate
+from holocart.firmware.config import Bounded, ConfigError, _FieldError, _line_map, _Model, read_yaml, validate
 
 PosFloat = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
@@ -305,7 +305,7 @@ def twist_warnings(sc: Scenario, robot, source: str = "", text: str = "") -> lis
     of TwistCommand (the host saturates it), beyond controller.max_linear_speed_m_s /
     max_angular_speed_rad_s, or needing a wheel faster than max_wheel_speed_rad_s (the
     controller scales it as a whole; field twists: at the worst heading)."""
-    from bus.codec import protocol
+    from holocart.bus.codec import protocol
 
     codec = protocol()["TwistCommand"]
     rng = {n: (codec.signal(n).minimum, codec.signal(n).maximum) for n in ("vx", "vy", "wz")}

@@ -10,21 +10,21 @@ import sys
 
 import can
 
-from bus.factory import BusError
-from firmware.config import ConfigError
+from holocart.bus.factory import BusError
+from holocart.firmware.config import ConfigError
 
 # subcommand -> ("module" or "module:object", help). The target has add_arguments(parser) and
 # run(args) -> exit code.
 COMMANDS = {
-    "run": ("sim.cmd_run", "run the whole robot (controller, drivers, plant) through a scenario"),
-    "check": ("sim.cmd_check", "validate a robot config and print its kinematics and bus budget"),
-    "dbc": ("bus.table", "print the CAN frame table straight from bus/holocart.dbc"),
-    "controller": ("sim.cmd_nodes:controller", "run only the motion controller, in real time"),
-    "drivers": ("sim.cmd_nodes:drivers", "run only the motor drivers with the plant, in real time"),
-    "twist": ("sim.cmd_nodes:twist", "send a twist stream (VX VY WZ) to a running controller"),
-    "estop": ("sim.cmd_nodes:estop", "send the emergency stop frame"),
-    "reset": ("sim.cmd_nodes:reset", "clear a latched controller FAULT"),
-    "perf": ("sim.cmd_perf", "measure lockstep speed, codec and plant cost, real-time loop timing"),
+    "run": ("holocart.sim.cli.run", "run the whole robot (controller, drivers, plant) through a scenario"),
+    "check": ("holocart.sim.cli.check", "validate a robot config and print its kinematics and bus budget"),
+    "dbc": ("holocart.sim.cli.dbc", "print the CAN frame table straight from bus/holocart.dbc"),
+    "controller": ("holocart.sim.cli.nodes:controller", "run only the motion controller, in real time"),
+    "drivers": ("holocart.sim.cli.nodes:drivers", "run only the motor drivers with the plant, in real time"),
+    "twist": ("holocart.sim.cli.nodes:twist", "send a twist stream (VX VY WZ) to a running controller"),
+    "estop": ("holocart.sim.cli.nodes:estop", "send the emergency stop frame"),
+    "reset": ("holocart.sim.cli.nodes:reset", "clear a latched controller FAULT"),
+    "perf": ("holocart.sim.cli.perf", "measure lockstep speed, codec and plant cost, real-time loop timing"),
 }
 
 

@@ -1,0 +1,1 @@
+"""The motion controller: twist in, wheel setpoints out, odometry from driver feedback."""

@@ -1,0 +1,1 @@
+"""The `holocart` command line: the only code that parses arguments and prints."""

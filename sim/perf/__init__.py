@@ -1,0 +1,1 @@
+"""Micro-benchmarks behind `holocart perf`: codecs and buses, the plant step."""

@@ -1,0 +1,1 @@
+"""The physical plant: pymunk chassis, roller-friction contacts, DC motors, encoders, the arena."""
