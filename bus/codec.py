@@ -39,6 +39,7 @@ import can
 from cantools.database.conversion import IdentityConversion, LinearIntegerConversion
 
 from holocart.bus.dbc import database
+from holocart.firmware.errors import ProtocolError
 
 #: every value FrameError.reason can take
 FRAME_ERROR_REASONS = ("unknown_id", "bad_dlc", "remote", "error_frame", "extended", "fd")
@@ -411,6 +412,22 @@ class Protocol:
         """The VAL_ table of a signal (``{}`` if it has none)."""
         return dict(self[message].signal(signal).choices or {})
 
+    def names(self, message: str, signal: str) -> dict[str, int]:
+        """The VAL_ table of a signal by name: ``{'ENABLE': 1, ...}`` (ProtocolError if it has none)."""
+        table = self.choices(message, signal)
+        if not table:
+            raise ProtocolError(f"{message}.{signal} has no VAL_ table")
+        return {v: k for k, v in table.items()}
+
+    def flags(self, message: str, signal: str) -> dict[str, int]:
+        """The VAL_ table of a bit-flag signal: ``{'ESTOP': 1, ...}``, every value one bit
+        (ProtocolError otherwise: the DBC and the firmware disagree, fail at construction)."""
+        table = self.names(message, signal)
+        bad = [n for n, v in table.items() if v <= 0 or v & (v - 1)]
+        if bad:
+            raise ProtocolError(f"{message}.{signal}: VAL_ entries {bad} are not single bits")
+        return table
+
     def classify(self, msg: can.Message) -> str | None:
         """The FrameError reason this frame would raise in :meth:`decode_message`, or None if valid."""
         if msg.is_error_frame:
@@ -447,41 +464,12 @@ class Protocol:
         return c, c.decode_seq(data)
 
 
-_BIT_ITEM = re.compile(r"^\s*(\d+)\s+(.+?)\s*(?:\(.*\))?\s*\.?\s*$")
-_ALL_NODES = re.compile(r"all\s*\(\s*node\s*=\s*(\d+)\s*\)")
-
-
-def comment_bits(comment: str | None) -> dict[str, int]:
-    """Bit numbers from a DBC comment 'Fault bits: 0 e-stop, 1 feedback timeout, ...'.
-
-    Returns {'e-stop': 0, 'feedback timeout': 1, ...} (names lower-cased, parentheses dropped);
-    ValueError when the comment has no bit list. The DBC documents bit fields this way, so
-    firmware reads their meaning from it instead of repeating bit numbers.
-    """
-    if not comment or ":" not in comment:
-        raise ValueError(f"no bit list in DBC comment {comment!r}")
-    out = {}
-    for part in comment.split(":", 1)[1].split(","):
-        m = _BIT_ITEM.match(part)
-        if m:
-            out[m.group(2).lower()] = int(m.group(1))
-    return out
-
-
-def broadcast_node(comment: str | None) -> int:
-    """The 'all nodes' value from a DBC comment '... or all (node = 0) ...'; ValueError if absent."""
-    m = _ALL_NODES.search(comment or "")
-    if not m:
-        raise ValueError(f"no 'all (node = N)' in DBC comment {comment!r}")
-    return int(m.group(1))
-
-
 @functools.lru_cache(maxsize=None)
 def protocol(path: str | None = None) -> Protocol:
     """The compiled protocol of ``path`` (default: the shipped bus/holocart.dbc), cached."""
     return Protocol(database(path))
 
 
-__all__ = ["FRAME_ERROR_REASONS", "FrameError", "MessageCodec", "Protocol", "SignalSpec", "broadcast_node",
-           "comment_bits", "protocol"]
+__all__ = ["FRAME_ERROR_REASONS", "FrameError", "MessageCodec", "Protocol", "ProtocolError", "SignalSpec",
+           "protocol"]
 

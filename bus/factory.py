@@ -34,14 +34,9 @@ from typing import Any
 
 import can
 
+from holocart.firmware.errors import BusError
+
 from holocart.firmware.config import MAX_BITRATE, MIN_BITRATE
-
-
-class BusError(ValueError):
-    """A bus spec is malformed, names an unknown interface, or the bus cannot be opened.
-
-    ``str()`` is a one-line message for the user.
-    """
 
 
 def known_interfaces() -> tuple[str, ...]:

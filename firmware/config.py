@@ -23,6 +23,8 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from holocart.firmware.errors import ConfigError
+
 PosFloat = Annotated[float, Field(gt=0)]
 NonNegFloat = Annotated[float, Field(ge=0)]
 
@@ -42,10 +44,6 @@ Rate = Bounded(ge=0.1, le=10_000.0)              # a loop or transmit rate, Hz
 Timeout = Bounded(ge=1e-3, le=3600.0)            # s
 Point = tuple[Length, Length]
 WorldPoint = tuple[WorldLength, WorldLength]
-
-
-class ConfigError(ValueError):
-    """A robot or scenario file is invalid; str() is the one-line message for the user."""
 
 
 class _Model(BaseModel):
@@ -173,8 +171,19 @@ class WheelConfig(_Model):
 
 # --- firmware nodes ------------------------------------------------------------------------------
 
+class ControllerModel(_Model):
+    """The rigid-body model behind the controller's feed-forward. Each value omitted is the
+    robot's own (chassis, motor, plant): set one to give the controller a model that disagrees
+    with the plant, as a real robot's model does."""
+
+    mass_kg: Bounded(ge=0.1, le=10_000.0) | None = None
+    yaw_inertia_kgm2: Bounded(gt=0.0, le=1e5) | None = None
+    rolling_resistance_m: Bounded(ge=0.0, le=1.0) | None = None   # η
+    wheel_inertia_kgm2: Bounded(ge=0.0, le=100.0) | None = None    # at the wheel, rotor reflected included
+
+
 class ControllerConfig(_Model):
-    """Motion controller: loop rate, limits, timeouts, what it publishes."""
+    """Motion controller: loop rate, limits, timeouts, what it publishes, its model."""
 
     loop_rate_hz: Rate = 1000.0
     max_wheel_speed_rad_s: Bounded(gt=0.0, le=1000.0) = 25.0
@@ -190,6 +199,7 @@ class ControllerConfig(_Model):
     auto_enable: bool = False
     odometry_rate_hz: Rate = 100.0
     state_rate_hz: Rate = 10.0
+    model: ControllerModel = ControllerModel()
 
 
 class StopModes(_Model):
@@ -210,6 +220,7 @@ class StopModes(_Model):
 class DriversConfig(_Model):
     """Motor drivers (one per wheel): velocity loop, watchdog, fault thresholds, transmit rates."""
 
+    protocol: Literal["holocart"] = "holocart"   # the wire profile the drivers (and the controller) speak
     loop_rate_hz: Rate = 1000.0
     velocity_kp_nm_s_per_rad: Bounded(ge=0.0, le=1000.0) = 0.5
     velocity_ki_nm_per_rad: Bounded(ge=0.0, le=100_000.0) = 5.0

@@ -284,16 +284,15 @@ def test_valid_frames_classify_as_none():
         assert PROTO.decode_message(msg)[0] is c
 
 
-def test_bit_lists_and_the_broadcast_node_are_read_from_dbc_comments():
-    from holocart.bus.codec import broadcast_node, comment_bits
+def test_flag_and_enum_meanings_are_read_from_val_tables():
+    from holocart.firmware.errors import ProtocolError
 
     p = protocol()
-    faults = comment_bits(p["ControllerState"].signal("fault").comment)
-    assert faults["e-stop"] == 0 and faults["feedback timeout"] == 1 and len(set(faults.values())) == len(faults)
-    assert comment_bits("Error bits: 0 over-current (sustained), 3 watchdog expired (not latched).") == \
-        {"over-current": 0, "watchdog expired": 3}
-    assert broadcast_node(p["DriverCommand"].comment) == 0
-    with pytest.raises(ValueError, match="no bit list"):
-        comment_bits("just words")
-    with pytest.raises(ValueError, match="all"):
-        broadcast_node("no such phrase")
+    faults = p.flags("ControllerState", "fault")
+    assert faults["ESTOP"] == 1 and faults["FEEDBACK_TIMEOUT"] == 2 and len(set(faults.values())) == len(faults)
+    assert p.names("DriverCommand", "node") == {"ALL": 0}
+    assert p.names("DriverCommand", "command")["QUICK_STOP"] == 4
+    with pytest.raises(ProtocolError, match="has no VAL_ table"):
+        p.names("TwistCommand", "vx")
+    with pytest.raises(ProtocolError, match="not single bits"):
+        p.flags("ControllerState", "state")       # 0, 1, 2: an enum, not flags

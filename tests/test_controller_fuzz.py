@@ -74,9 +74,9 @@ def check_invariants(ctl: MotionController) -> None:
     if ctl.state != ctl.ACTIVE:
         assert sp == (0.0,) * ctl.n and tq == (0.0,) * ctl.n and ctl.cmd_twist == (0.0, 0.0, 0.0)
     assert all(math.isfinite(v) for v in sp + tq + ctl.cmd_twist + ctl.odom_pose + ctl.odom_twist)
-    assert max(abs(v) for v in sp) <= ctl.max_wheel_speed * (1 + 1e-9)
+    assert max(abs(v) for v in sp) <= ctl.limiter.max_wheel_speed * (1 + 1e-9)
     vx, vy, wz = ctl.cmd_twist
-    assert math.hypot(vx, vy) <= ctl.max_lin * (1 + 1e-9) and abs(wz) <= ctl.max_ang * (1 + 1e-9)
+    assert math.hypot(vx, vy) <= ctl.limiter.max_lin * (1 + 1e-9) and abs(wz) <= ctl.limiter.max_ang * (1 + 1e-9)
     assert -math.pi <= ctl.odom_pose[2] <= math.pi
 
 

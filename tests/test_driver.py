@@ -16,7 +16,7 @@ import pytest
 from holocart.bus.codec import protocol
 from holocart.firmware.config import load_robot
 from holocart.firmware.driver.node import (CURRENT_SHORTFALL_FRACTION, DRIVEN_HARD_FRACTION, OVERCURRENT_FRACTION, STOP_SETTLE_S,
-                             MotorDriver, parse_error_bits)
+                             MotorDriver)
 from fakes import ExactWheel, FirstOrderMotor, RecordingBus
 
 P = protocol()
@@ -147,9 +147,9 @@ def rig(make_rig) -> Rig:
 
 
 # ============================================================================================ wire
-def test_error_bits_and_states_come_from_the_dbc():
+def test_error_flags_and_states_are_the_dbcs_val_tables():
     fb = P.node("DriverFeedback", 1)
-    bits = parse_error_bits(fb.signal("error").comment)
+    bits = {k.lower(): v for k, v in P.flags(fb.name, "error").items()}
     assert bits == {"overcurrent": 1, "encoder_loss": 2, "command_range": 4, "watchdog": 8, "estop": 16,
                     "id_clash": 32, "loop_overrun": 64}
     with RecordingBus() as bus:
@@ -159,11 +159,21 @@ def test_error_bits_and_states_come_from_the_dbc():
         assert drv.latched_mask == sum(bits.values()) & ~bits["watchdog"]   # every bit but the watchdog
 
 
-def test_a_dbc_comment_without_a_bit_for_every_fault_is_a_construction_error():
-    with pytest.raises(ValueError, match="encoder loss"):
-        parse_error_bits("Error bits: 0 over-current, 2 command out of range, 3 watchdog, 4 e-stop.")
-    with pytest.raises(ValueError, match="no bit list"):
-        parse_error_bits(None)
+def test_a_dbc_whose_val_tables_disagree_with_the_driver_is_a_construction_error(tmp_path):
+    from holocart.bus.codec import Protocol
+    from holocart.bus.dbc import database
+    from holocart.firmware.errors import ProtocolError
+    from holocart.firmware.profiles.holocart.driver import check_lifecycle_tables
+
+    text = (ROOT / "bus" / "holocart.dbc").read_text()
+    bad = tmp_path / "bits.dbc"
+    bad.write_text(text.replace('VAL_ 129 error 1 "OVERCURRENT" 2 "ENCODER_LOSS"', 'VAL_ 129 error 1 "OVERCURRENT" 3 "ENCODER_LOSS"'))
+    with pytest.raises(ProtocolError, match="not single bits"):
+        check_lifecycle_tables(Protocol(database(str(bad))), "DriverFeedback_1")
+    bad = tmp_path / "states.dbc"
+    bad.write_text(text.replace('VAL_ 129 state 0 "DISABLED" 1 "ENABLED" 2 "FAULT"', 'VAL_ 129 state 0 "IDLE" 1 "ENABLED" 2 "FAULT"'))
+    with pytest.raises(ProtocolError, match="DriverFeedback_1.state"):
+        check_lifecycle_tables(Protocol(database(str(bad))), "DriverFeedback_1")
 
 
 def test_a_slot_outside_the_robot_is_a_construction_error():

@@ -41,8 +41,6 @@ from vcan_tools import CANDUMP_LINE, can_utils
 
 from holocart.bus.codec import protocol
 from holocart.firmware.config import load_robot
-from holocart.bus.codec import broadcast_node, comment_bits
-from holocart.firmware.driver.node import parse_error_bits
 
 pytestmark = pytest.mark.vcan
 
@@ -95,9 +93,9 @@ SETPOINT_FRAMES = {
 }
 ST = P["ControllerState"]
 ST_STATE = {name: v for v, name in P.choices("ControllerState", "state").items()}
-FAULT_BIT = {name: 1 << bit for name, bit in comment_bits(ST.signal("fault").comment).items()}
+FAULT_BIT = P.flags(ST.name, "fault")
 FB_STATE = {name: v for v, name in P.choices(FEEDBACK[0], "state").items()}
-DRV_ERR = parse_error_bits(P[FEEDBACK[0]].signal("error").comment)
+DRV_ERR = P.flags(FEEDBACK[0], "error")
 
 LOOP_S = 1.0 / CFG.controller.loop_rate_hz
 STATE_S = 1.0 / CFG.controller.state_rate_hz
@@ -107,7 +105,7 @@ FB_TIMEOUT_S = CFG.controller.feedback_timeout_s
 #: plus one for the order of the frames within a tick
 REPORT_TICKS = round(STATE_S / LOOP_S) + 1
 #: DriverCommand.node value addressing every driver, from the DBC comment
-ALL_NODES = broadcast_node(P["DriverCommand"].comment)
+ALL_NODES = P.names("DriverCommand", "node")["ALL"]
 
 
 def _holocart() -> list[str]:
@@ -478,7 +476,7 @@ def test_cansend_drive_sideways_then_driver_loss_faults(rig: Rig) -> None:
     check_odometry(cap, w0, w1, "y", vy, "x")
 
     # driver loss: FAULT with exactly the feedback-timeout bit, within the configured timeout
-    assert fault["fault"] == FAULT_BIT["feedback timeout"], f"fault bits {fault['fault']:#x}"
+    assert fault["fault"] == FAULT_BIT["FEEDBACK_TIMEOUT"], f"fault bits {fault['fault']:#x}"
     last = {name: cap.decoded(name)[-1][0] for name in FEEDBACK}
     t_last_fb = max(last.values())
     assert not any(cap.decoded(name, after=t_fault) for name in FEEDBACK), "feedback after the kill"
@@ -506,7 +504,7 @@ def test_cansend_drive_sideways_then_driver_loss_faults(rig: Rig) -> None:
 def test_estop_and_reset_commands(rig: Rig) -> None:
     rig.start(drivers=True)
     cap = rig.cap
-    estop_bit = FAULT_BIT["e-stop"]
+    estop_bit = FAULT_BIT["ESTOP"]
 
     rig.cli("estop", "--bus", rig.bus)
     t_estop = cap.wait_for("the EStop frame", lambda: last_frame_time(cap, "EStop"))
@@ -515,7 +513,7 @@ def test_estop_and_reset_commands(rig: Rig) -> None:
     assert v["fault"] == estop_bit, f"fault bits {v['fault']:#x}"
     # the drivers got it too: FAULT with their e-stop error bit
     cap.wait_for("DriverFeedback FAULT with the e-stop error", lambda: all(
-        any(v["state"] == FB_STATE["FAULT"] and v["error"] & DRV_ERR["estop"]
+        any(v["state"] == FB_STATE["FAULT"] and v["error"] & DRV_ERR["ESTOP"]
             for _, v in cap.decoded(n, t_estop))
         for n in FEEDBACK))
 

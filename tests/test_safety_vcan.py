@@ -88,7 +88,7 @@ def test_spoofed_setpoints_then_a_flood_leave_the_robot_at_rest_and_every_node_r
     t_spoof = cap.wait_for("a spoofed frame", lambda: next(
         (t for t, v in cap.decoded(sp.name) if abs(v["speed_0"] - 10.0) < 1e-9), None))
     t_fault, fault = cap.wait_for("ControllerState FAULT with the id clash bit", lambda: first_state(
-        cap, t_spoof, lambda v: v["state"] == ST_STATE["FAULT"] and v["fault"] & FAULT_BIT["id clash"]))
+        cap, t_spoof, lambda v: v["state"] == ST_STATE["FAULT"] and v["fault"] & FAULT_BIT["ID_CLASH"]))
     # reported within a state period of controller ticks (counted on the setpoint group the
     # spoofer does not use, so that a stalled machine sends fewer ticks instead of failing)
     ticks = len(cap.decoded("WheelSetpoints_1", t_spoof, t_fault))

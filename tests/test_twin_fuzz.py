@@ -240,7 +240,7 @@ def run_driver_twins(n_frames: int, seed: int, slot: int = 1, per_tick: int = 20
     tx = {DB.get_message_by_name(f"DriverFeedback_{node}").frame_id,
           DB.get_message_by_name(f"DriverHeartbeat_{node}").frame_id}
     oracle = Oracle(rx, tx, {"DriverCommand": {"command"}},
-                    addressed=lambda m, v: m.name != "DriverCommand" or int(v["node"]) in (0, node))
+                    addressed=lambda m, v: m.name != "DriverCommand" or getattr(v["node"], "value", v["node"]) in (0, node))
     gen = Garbage(rng, sorted(oracle.rx) + sorted(tx), makers)
     period = 1.0 / cfg.drivers.loop_rate_hz
     t = 0.0

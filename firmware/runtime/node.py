@@ -13,7 +13,7 @@ from typing import Callable
 
 import can
 
-from holocart.bus.codec import protocol
+from holocart.bus.codec import MessageCodec, Protocol
 
 log = logging.getLogger(__name__)
 
@@ -39,15 +39,18 @@ class Periodic:
 
 
 class Node:
-    """Base of the motion controller and the motor drivers."""
+    """Base of the motion controller and the motor drivers: the frame machinery of an MCU's CAN
+    peripheral and stack, for whatever wire profile fills `handlers`, `periodic` and `tx_ids`."""
 
-    #: frame id -> handler(values_tuple, timestamp); filled by subclasses in __init__
+    #: frame id -> handler(values_tuple, timestamp); filled by the node's wire profile
     handlers: dict[int, Callable[[tuple, float], None]]
 
-    def __init__(self, name: str, bus: can.BusABC):
+    def __init__(self, name: str, bus: can.BusABC, proto: Protocol):
+        """proto: the codecs of the frames this node's profile speaks (what it decodes, and what
+        it classifies a refused frame against)."""
         self.name = name
         self.bus = bus
-        self.proto = protocol()
+        self.proto = proto
         self._codec_by_id = self.proto.by_id
         self.handlers = {}
         self.periodic: list[Periodic] = []
@@ -134,7 +137,7 @@ class Node:
         return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(ids)]
 
     # --- transmit side ----------------------------------------------------------------------------
-    def send(self, codec, values, now: float) -> bool:
+    def send(self, codec: MessageCodec, values, now: float) -> bool:
         """Encode `values` (signal order) with `codec` and send; failures are counted, not raised."""
         msg = codec.message_seq(values, now)
         if codec.saturated:

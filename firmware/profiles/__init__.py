@@ -1,0 +1,35 @@
+"""Wire profiles: how a node's behaviour meets the frames of one protocol.
+
+A node (holocart.firmware.driver / .controller) knows nothing of frame layouts. A profile binds it
+to frames: it decodes each frame into an event for the node, encodes the node's outputs, owns the
+periodic-transmit table, the acceptance filter and the node's transmit ids, and decides what feeds
+a watchdog. One module per protocol and node side; this registry finds them by name
+(`drivers.protocol`). Writing a new protocol means adding its modules and a line here.
+"""
+
+from __future__ import annotations
+
+from holocart.firmware.config import RobotConfig
+from holocart.firmware.profiles.holocart.client import HolocartDriverClient
+from holocart.firmware.profiles.holocart.driver import HolocartDriverWire
+from holocart.firmware.profiles.holocart.host import HolocartHostWire
+
+__all__ = ["DRIVER_WIRES", "DRIVER_CLIENTS", "driver_wire", "driver_client", "host_wire"]
+
+#: drivers.protocol -> the emulated driver's profile
+DRIVER_WIRES = {"holocart": HolocartDriverWire}
+#: drivers.protocol -> the controller's client for such drivers
+DRIVER_CLIENTS = {"holocart": HolocartDriverClient}
+
+
+def driver_wire(cfg: RobotConfig) -> type[HolocartDriverWire]:
+    return DRIVER_WIRES[cfg.drivers.protocol]
+
+
+def driver_client(cfg: RobotConfig) -> type[HolocartDriverClient]:
+    return DRIVER_CLIENTS[cfg.drivers.protocol]
+
+
+def host_wire(cfg: RobotConfig) -> type[HolocartHostWire]:
+    """The controller's host frames (twist, commands, e-stop, state, odometry): holocart's own."""
+    return HolocartHostWire
