@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import os
 import socket
+from collections.abc import Iterator
 
 import pytest
+
+from rigs import DriverRig, close_buses
+from vcan_rig import VcanRig
 
 # --------------------------------------------------------------------------
 # python-can's own configuration (CAN_INTERFACE / CAN_CHANNEL / CAN_BITRATE /
@@ -98,3 +102,36 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if "vcan_channel" in getattr(item, "fixturenames", ()) and item.get_closest_marker("vcan") is None:
             item.add_marker(pytest.mark.vcan)
+
+# --------------------------------------------------------------------------
+# The rigs (tests/rigs.py: in-process nodes under a simulated clock;
+# tests/vcan_rig.py: the nodes as processes on vcan0).
+
+
+@pytest.fixture(autouse=True)
+def _close_rig_buses():
+    """Shut down every RecordingBus a rig opened during the test (rigs.recording_bus)."""
+    yield
+    close_buses()
+
+
+@pytest.fixture
+def make_rig():
+    """Driver rigs: make_rig(cfg=CFG, slot=0, motor=None, **motor_kw) -> rigs.DriverRig (closed after the test)."""
+    return DriverRig
+
+
+@pytest.fixture
+def rig(make_rig) -> DriverRig:
+    """One driver rig: slot 0 of the reference robot on a RecordingBus, a first-order motor behind it."""
+    return make_rig()
+
+
+@pytest.fixture
+def vcan_rig(vcan_channel: str, tmp_path) -> Iterator[VcanRig]:
+    """candump and the node processes on vcan0 (vcan_rig.VcanRig); whatever still runs is stopped after."""
+    r = VcanRig(vcan_channel, tmp_path)
+    try:
+        yield r
+    finally:
+        r.close()

@@ -1,208 +1,25 @@
 """The motion controller node on a recording fake bus, with a trivial motor model for the drivers.
 
-`FakeDrivers` stands in for every motor driver at once: it reads what the controller sent (from
-the RecordingBus), follows the lifecycle commands and the setpoints (speed = setpoint, or a
-first-order lag) and answers with DriverFeedback frames whose positions integrate the speed.
-Everything runs under a SimClock and the real Scheduler, so timings are exact.
+The rig is tests/rigs.py's ControllerRig: `FakeDrivers` stands in for every motor driver at once
+(it reads what the controller sent from the RecordingBus, follows the lifecycle commands and the
+setpoints, speed = setpoint or a first-order lag, and answers with DriverFeedback frames whose
+positions integrate the speed). Everything runs under a SimClock and the real Scheduler, so
+timings are exact.
 """
 
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import can
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as hst
 
-from holocart.bus.codec import protocol
-from holocart.firmware.runtime.clock import SimClock
 from holocart.firmware.config import load_robot
 from holocart.firmware.controller.node import STAGES, MotionController
 from holocart.firmware.model.kinematics import integrate_pose
-from holocart.firmware.runtime.scheduler import Scheduler
-from fakes import RecordingBus
-
-PROTO = protocol()
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-CFG = load_robot(CONFIGS / "mecanum4.yaml")
-
-
-def with_controller(cfg, **over):
-    return cfg.model_copy(update={"controller": cfg.controller.model_copy(update=over)})
-
-
-def with_setpoints(cfg, mode):
-    proto = cfg.bus.protocol.model_copy(update={"setpoints": mode})
-    return cfg.model_copy(update={"bus": cfg.bus.model_copy(update={"protocol": proto})})
-
-
-class FakeDrivers:
-    """Every driver of the robot, trivially: speed follows the setpoint, position integrates it."""
-
-    def __init__(self, cfg, bus: RecordingBus, tau_s: float = 0.0):
-        self.cfg = cfg
-        self.bus = bus
-        self.n = len(cfg.wheels)
-        self.tau_s = tau_s
-        fb = [PROTO.node("DriverFeedback", w.node_id) for w in cfg.wheels]
-        self.fb = fb
-        self.states = {v: k for k, v in PROTO.choices(fb[0].name, "state").items()}
-        self.state = [self.states["DISABLED"]] * self.n
-        self.error = [0] * self.n
-        self.speed = [0.0] * self.n
-        self.target = [0.0] * self.n
-        self.pos = [0.0] * self.n  # counts, unbounded
-        self.pushed = [0.0] * self.n  # wheel speed from outside (a robot pushed by hand), rad/s
-        self.cpr = [cfg.wheel_motor(i).counts_per_wheel_rev for i in range(self.n)]
-        self.silent: set[int] = set()
-        self.frames: list[can.Message] = []  # everything the controller sent, in order
-        self.last = None
-        self.node_of = {w.node_id: i for i, w in enumerate(cfg.wheels)}
-        self.sp_codecs = {}
-        for c in PROTO.kind("WheelSetpoints"):
-            self.sp_codecs[c.frame_id] = (c, [(j, int(s.split("_")[1]), s.startswith("torque"))
-                                              for j, s in enumerate(c.signal_names)])
-        for w in cfg.wheels:
-            c = PROTO.node("WheelSetpoint", w.node_id)
-            self.sp_codecs[c.frame_id] = (c, [(c.signal_names.index("speed"), self.node_of[w.node_id], False),
-                                              (c.signal_names.index("torque"), self.node_of[w.node_id], True)])
-        self.dcmd = PROTO["DriverCommand"]
-
-    def step(self, now: float) -> None:
-        dt = 0.0 if self.last is None else now - self.last
-        self.last = now
-        self._consume()
-        for i in range(self.n):
-            tgt = self.target[i] if self.state[i] == self.states["ENABLED"] else 0.0
-            if self.tau_s <= 0.0 or dt <= 0.0:
-                self.speed[i] = tgt
-            else:
-                self.speed[i] += (tgt - self.speed[i]) * (1.0 - math.exp(-dt / self.tau_s))
-            if self.pushed[i]:
-                self.speed[i] = self.pushed[i]
-            self.pos[i] += self.speed[i] * dt * self.cpr[i] / (2.0 * math.pi)
-            if i in self.silent:
-                continue
-            self.bus.inject(self.fb[i].message({"position": int(math.floor(self.pos[i])),
-                                                "speed": self.speed[i], "current": 0.0,
-                                                "state": self.state[i], "error": self.error[i]},
-                                               timestamp=now))
-
-    def _consume(self) -> None:
-        """Take what the controller sent since the last call: record it, apply it."""
-        for m in self.bus.take():
-            self.frames.append(m)
-            if m.arbitration_id in self.sp_codecs:
-                c, fill = self.sp_codecs[m.arbitration_id]
-                vals = c.decode_seq(m.data)
-                for j, slot, is_tq in fill:
-                    if slot < self.n and not is_tq:
-                        self.target[slot] = vals[j]
-            elif m.arbitration_id == self.dcmd.frame_id:
-                d = self.dcmd.decode(m.data)
-                name = PROTO.choices("DriverCommand", "command")[d["command"]]
-                for i in range(self.n):
-                    if self.state[i] == self.states["FAULT"] and name != "CLEAR_ERRORS":
-                        continue
-                    if name == "ENABLE":
-                        self.state[i] = self.states["ENABLED"]
-                    elif name == "DISABLE":
-                        self.state[i] = self.states["DISABLED"]
-                    elif name == "CLEAR_ERRORS":
-                        self.state[i] = self.states["DISABLED"]
-                        self.error[i] = 0
-
-    # --- reading what the controller sent ---------------------------------------------------------
-    def setpoints(self):
-        """[(t, [speed per slot], [torque per slot])] per controller tick (from its setpoint frames)."""
-        self._consume()
-        out = {}
-        for m in self.frames:
-            if m.arbitration_id in self.sp_codecs:
-                c, fill = self.sp_codecs[m.arbitration_id]
-                vals = c.decode_seq(m.data)
-                row = out.setdefault(m.timestamp, ([None] * self.n, [None] * self.n))
-                for j, slot, is_tq in fill:
-                    if slot < self.n:
-                        row[1 if is_tq else 0][slot] = vals[j]
-        return [(t, sp, tq) for t, (sp, tq) in sorted(out.items())]
-
-    def decoded(self, name: str):
-        self._consume()
-        c = PROTO[name]
-        return [dict(c.decode(m.data), _t=m.timestamp) for m in self.frames if m.arbitration_id == c.frame_id]
-
-
-_open_buses: list[RecordingBus] = []
-
-
-def recording_bus(**kw) -> RecordingBus:
-    b = RecordingBus(**kw)
-    _open_buses.append(b)
-    return b
-
-
-@pytest.fixture(autouse=True)
-def _shutdown_buses():
-    yield
-    while _open_buses:
-        _open_buses.pop().shutdown()
-
-
-class Rig:
-    """Controller + FakeDrivers + a host, on one RecordingBus under a SimClock scheduler."""
-
-    def __init__(self, cfg=CFG, tau_s: float = 0.0, drivers: bool = True, first=()):
-        """first: (name, period_s, fn(rig, now)) tasks registered before everything else."""
-        self.cfg = cfg
-        self.bus = recording_bus()
-        self.ctl = MotionController(cfg, self.bus)
-        self.clock = SimClock()
-        self.sched = Scheduler(self.clock)
-        self.drv = FakeDrivers(cfg, self.bus, tau_s)
-        self._twist = None
-        for name, period, fn in first:
-            self.sched.add(name, period, lambda now, fn=fn: fn(self, now))
-        self.sched.add("host", 1.0 / cfg.bus.protocol.command_rate_hz, self._host_tick)
-        if drivers:
-            self.sched.add("drivers", 1.0 / cfg.drivers.feedback_rate_hz, self.drv.step)
-        self.sched.add_node(self.ctl, 1.0 / cfg.controller.loop_rate_hz)
-        self.last_twist_sent = None
-        self.seq = 0
-
-    def _host_tick(self, now):
-        if self._twist is not None:
-            self.send_twist(*self._twist)
-
-    def send(self, name: str, **values):
-        c = PROTO[name]
-        self.bus.inject(c.message({k: v for k, v in values.items()}, timestamp=self.clock.now()))
-
-    def send_twist(self, vx, vy, wz, frame="BODY"):
-        self.seq = (self.seq + 1) % 256
-        self.send("TwistCommand", vx=vx, vy=vy, wz=wz, frame=frame, seq=self.seq)
-        self.last_twist_sent = self.clock.now()
-
-    def stream(self, vx, vy, wz, frame="BODY"):
-        self._twist = (vx, vy, wz, frame)
-
-    def stop_stream(self):
-        self._twist = None
-
-    def command(self, name):
-        self.send("ControllerCommand", command=name)
-
-    def estop(self):
-        self.send("EStop", source=0)
-
-    def run(self, dt):
-        self.sched.run_for(dt)
-
-    @property
-    def state(self):
-        return self.ctl.state_name
+from rigs import CFG, CONFIGS, PROTO, ControllerRig, recording_bus, with_controller, with_setpoints
 
 
 def ik(vx, vy, wz, cfg=CFG):
@@ -213,7 +30,7 @@ def ik(vx, vy, wz, cfg=CFG):
 # lifecycle
 
 def test_starts_inactive_and_commands_every_wheel_exactly_zero():
-    r = Rig()
+    r = ControllerRig()
     r.run(0.1)
     assert r.state == "INACTIVE"
     rows = r.drv.setpoints()
@@ -224,7 +41,7 @@ def test_starts_inactive_and_commands_every_wheel_exactly_zero():
 
 
 def test_enable_enables_every_driver_and_goes_active():
-    r = Rig()
+    r = ControllerRig()
     r.run(0.01)
     r.command("ENABLE")
     r.run(0.01)
@@ -238,7 +55,7 @@ def test_enable_enables_every_driver_and_goes_active():
 
 
 def test_disable_disables_the_drivers_and_zeroes_every_wheel_at_once():
-    r = Rig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.stream(0.5, 0.0, 0.0)
     r.run(0.5)
@@ -256,7 +73,7 @@ def test_disable_disables_the_drivers_and_zeroes_every_wheel_at_once():
 
 
 def test_twists_before_enable_do_not_move_the_robot():
-    r = Rig()
+    r = ControllerRig()
     r.stream(0.5, 0.0, 0.0)
     r.run(0.3)
     assert r.state == "INACTIVE" and r.ctl.wheel_setpoints == (0.0,) * 4
@@ -267,7 +84,7 @@ def test_twists_before_enable_do_not_move_the_robot():
 
 
 def test_auto_enable_goes_active_on_the_first_twist():
-    r = Rig(with_controller(CFG, auto_enable=True))
+    r = ControllerRig(with_controller(CFG, auto_enable=True))
     r.run(0.05)
     assert r.state == "INACTIVE"
     r.stream(0.3, 0.0, 0.0)
@@ -279,7 +96,7 @@ def test_auto_enable_goes_active_on_the_first_twist():
 
 def test_estop_latches_fault_from_every_state_until_reset():
     for setup in ("INACTIVE", "ACTIVE"):
-        r = Rig()
+        r = ControllerRig()
         if setup == "ACTIVE":
             r.command("ENABLE")
             r.stream(0.5, 0.2, 0.3)
@@ -308,7 +125,7 @@ def test_estop_latches_fault_from_every_state_until_reset():
 
 
 def test_lifecycle_commands_in_one_tick_apply_in_arrival_order():
-    r = Rig()
+    r = ControllerRig()
     r.run(0.01)
     r.command("ENABLE")
     r.command("DISABLE")
@@ -320,7 +137,7 @@ def test_lifecycle_commands_in_one_tick_apply_in_arrival_order():
 
 
 def test_reset_while_active_is_refused():
-    r = Rig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.run(0.05)
     r.command("RESET")
@@ -332,7 +149,7 @@ def test_reset_while_active_is_refused():
 # twist path: limits, IK, timeouts
 
 def test_step_twist_settles_to_the_ik_wheel_speeds_on_every_wheel():
-    r = Rig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.stream(0.4, -0.2, 0.6)
     r.run(1.0)
@@ -346,7 +163,7 @@ def test_step_twist_settles_to_the_ik_wheel_speeds_on_every_wheel():
 def test_when_twist_stops_every_wheel_reaches_exactly_zero_within_timeout_plus_decel():
     cc = CFG.controller
     vx, vy, wz = 0.6, 0.2, 0.8  # every wheel > 1 rad/s, none saturated
-    r = Rig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.stream(vx, vy, wz)
     r.run(1.0)
@@ -375,7 +192,7 @@ def test_when_twist_stops_every_wheel_reaches_exactly_zero_within_timeout_plus_d
 
 def test_stop_after_timeout_respects_the_configured_deceleration():
     cc = CFG.controller
-    r = Rig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.stream(0.9, 0.0, 0.0)
     r.run(1.0)
@@ -397,7 +214,7 @@ def test_stop_after_timeout_respects_the_configured_deceleration():
 
 def test_acceleration_limit_keeps_direction():
     cc = CFG.controller
-    r = Rig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.run(0.01)
     r.stream(0.6, 0.8, 0.0)  # |v| = 1.0 = max_linear
@@ -414,7 +231,7 @@ def test_acceleration_limit_keeps_direction():
 
 def test_speed_clamp_keeps_the_direction_of_the_twist():
     cc = CFG.controller
-    r = Rig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.stream(3.0, 4.0, 1.0)  # 5 m/s asked, 1 m/s allowed
     r.run(2.0)
@@ -427,7 +244,7 @@ def test_speed_clamp_keeps_the_direction_of_the_twist():
 
 def test_wheel_speed_saturation_scales_the_whole_twist_and_is_reported():
     cfg = with_controller(CFG, max_wheel_speed_rad_s=10.0)
-    r = Rig(cfg)
+    r = ControllerRig(cfg)
     r.command("ENABLE")
     r.stream(0.5, 0.5, 1.0)  # needs ~ (0.5+0.5+0.37)/0.05 = 27 rad/s on one wheel
     r.run(1.5)
@@ -442,7 +259,7 @@ def test_wheel_speed_saturation_scales_the_whole_twist_and_is_reported():
 
 
 def test_field_centric_twist_is_rotated_by_the_odometry_heading():
-    r = Rig()
+    r = ControllerRig()
     r.run(0.01)
     # push the inactive robot through a quarter turn in 1 s: odometry heading -> pi/2
     r.drv.pushed = ik(0.0, 0.0, math.pi / 2)
@@ -461,7 +278,7 @@ def test_field_centric_twist_is_rotated_by_the_odometry_heading():
 
 
 def test_feedforward_torques_follow_the_dynamic_model_and_can_be_disabled():
-    r = Rig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.stream(1.0, 0.0, 0.0)
     r.run(0.2)  # accelerating at max_linear_accel
@@ -474,7 +291,7 @@ def test_feedforward_torques_follow_the_dynamic_model_and_can_be_disabled():
     _t, _sp, wire = r.drv.setpoints()[-1]
     assert wire == pytest.approx(want, abs=0.001)
 
-    r2 = Rig(with_controller(CFG, feedforward=False))
+    r2 = ControllerRig(with_controller(CFG, feedforward=False))
     r2.command("ENABLE")
     r2.stream(1.0, 0.0, 0.0)
     r2.run(0.2)
@@ -484,7 +301,7 @@ def test_feedforward_torques_follow_the_dynamic_model_and_can_be_disabled():
 
 def test_per_wheel_protocol_sends_one_setpoint_frame_per_driver():
     cfg = with_setpoints(CFG, "per_wheel")
-    r = Rig(cfg)
+    r = ControllerRig(cfg)
     r.command("ENABLE")
     r.stream(0.3, 0.1, 0.2)
     r.run(0.6)
@@ -497,7 +314,7 @@ def test_per_wheel_protocol_sends_one_setpoint_frame_per_driver():
 
 def test_three_wheel_robot_sends_zero_for_the_missing_slot_of_a_packed_frame():
     cfg = load_robot(CONFIGS / "kiwi3.yaml")
-    r = Rig(cfg)
+    r = ControllerRig(cfg)
     r.command("ENABLE")
     r.stream(0.2, 0.1, 0.5)
     r.run(0.6)
@@ -517,7 +334,7 @@ def test_three_wheel_robot_sends_zero_for_the_missing_slot_of_a_packed_frame():
 @pytest.mark.parametrize("slot", range(4))
 def test_silent_driver_faults_and_every_wheel_is_commanded_zero(slot):
     cc = CFG.controller
-    r = Rig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.stream(0.5, 0.0, 0.4)
     r.run(0.5)
@@ -537,7 +354,7 @@ def test_silent_driver_faults_and_every_wheel_is_commanded_zero(slot):
 
 
 def test_driver_that_never_answers_faults_after_enable():
-    r = Rig(drivers=False)
+    r = ControllerRig(drivers=False)
     r.command("ENABLE")
     r.run(0.2)
     assert r.state == "FAULT"
@@ -546,7 +363,7 @@ def test_driver_that_never_answers_faults_after_enable():
 
 def test_driver_error_bits_or_fault_state_fault_the_controller():
     for kind in ("error", "state"):
-        r = Rig()
+        r = ControllerRig()
         r.command("ENABLE")
         r.stream(0.3, 0.0, 0.0)
         r.run(0.3)
@@ -561,7 +378,7 @@ def test_driver_error_bits_or_fault_state_fault_the_controller():
 
 
 def test_driver_disabling_itself_while_active_faults():
-    r = Rig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.run(0.2)
     r.drv.state[1] = r.drv.states["DISABLED"]
@@ -570,7 +387,7 @@ def test_driver_disabling_itself_while_active_faults():
 
 
 def test_driver_errors_while_inactive_only_clear_drivers_ok():
-    r = Rig()
+    r = ControllerRig()
     r.run(0.05)
     r.drv.error[0] = 1
     r.run(0.05)
@@ -579,7 +396,7 @@ def test_driver_errors_while_inactive_only_clear_drivers_ok():
 
 
 def test_send_failures_longer_than_the_feedback_timeout_fault_with_bus_error():
-    r = Rig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.run(0.2)
     r.bus.fail_send = True
@@ -658,7 +475,7 @@ def test_slip_residual_measures_wheels_that_disagree():
 
 
 def test_odometry_and_state_frames_at_the_configured_rates():
-    r = Rig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.stream(0.4, 0.0, 0.5)
     r.run(1.0)
@@ -678,7 +495,7 @@ def test_odometry_and_state_frames_at_the_configured_rates():
 # bad input, overruns, stats
 
 def test_out_of_range_and_malformed_frames_are_counted_and_ignored():
-    r = Rig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.stream(0.3, 0.0, 0.0)
     r.run(0.3)
@@ -711,7 +528,7 @@ def test_out_of_range_and_malformed_frames_are_counted_and_ignored():
 
 
 def test_rejected_count_on_the_wire_wraps_and_reset_clears_it():
-    r = Rig()
+    r = ControllerRig()
     junk = can.Message(arbitration_id=0x7FF, data=[1], is_extended_id=False)
     r.bus.inject(*([junk] * 300))
     r.run(0.15)
@@ -737,7 +554,7 @@ def test_overruns_are_counted_and_reported_in_controller_state():
         if k["n"] % 100 == 0:
             rig.clock.advance(0.0025)
 
-    r = Rig(first=[("hog", 0.001, hog)])
+    r = ControllerRig(first=[("hog", 0.001, hog)])
     r.run(1.0)
     sched_overruns = r.sched.stats()["tasks"]["controller"]["overruns"]
     assert sched_overruns > 0 and r.ctl.overruns == sched_overruns
@@ -746,7 +563,7 @@ def test_overruns_are_counted_and_reported_in_controller_state():
 
 
 def test_stage_stats_time_every_stage():
-    r = Rig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.stream(0.4, 0.1, 0.2)
     r.run(0.2)
@@ -761,7 +578,7 @@ def test_stage_stats_time_every_stage():
 
 def test_receive_time_is_the_poll_time_not_the_interface_timestamp():
     # a real-time run over `virtual` or socketcan stamps frames with wall-clock epoch time
-    r = Rig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.run(0.01)
     c = PROTO["TwistCommand"]
@@ -815,7 +632,7 @@ def test_odometry_keeps_motion_that_arrives_late_after_a_host_stall():
 
 
 def test_the_tick_path_works_in_plain_python_floats():
-    r = Rig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.stream(0.4, 0.2, 0.3)
     r.run(0.3)

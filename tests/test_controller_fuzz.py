@@ -18,7 +18,7 @@ from holocart.firmware.config import load_robot
 from holocart.firmware.controller.node import MotionController
 from holocart.firmware.runtime.scheduler import Scheduler
 from fakes import RecordingBus
-from test_controller import FakeDrivers
+from rigs import FakeDrivers
 
 PROTO = protocol()
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

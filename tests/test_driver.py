@@ -1,149 +1,25 @@
 """The motor driver node on a recording fake bus with a first-order motor fake (tests/fakes.py).
 
-Time is driven by hand at drivers.loop_rate_hz: each step the motor integrates one period with
-the current of the previous tick, then the driver polls the bus and ticks at the new time, as
-the scheduler does.
+The rig is tests/rigs.py's DriverRig (fixtures `rig` and `make_rig` in tests/conftest.py). Time
+is driven by hand at drivers.loop_rate_hz: each step the motor integrates one period with the
+current of the previous tick, then the driver polls the bus and ticks at the new time, as the
+scheduler does.
 """
 
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import can
 import pytest
 
 from holocart.bus.codec import protocol
-from holocart.firmware.config import load_robot
 from holocart.firmware.driver.node import (CURRENT_SHORTFALL_FRACTION, DRIVEN_HARD_FRACTION, OVERCURRENT_FRACTION, STOP_SETTLE_S,
                              MotorDriver)
 from fakes import ExactWheel, FirstOrderMotor, RecordingBus
+from rigs import BROADCAST, CFG, D, DT, ROOT, packed_codec, with_drivers, with_setpoints
 
 P = protocol()
-ROOT = Path(__file__).resolve().parents[1]
-CFG = load_robot(ROOT / "configs" / "mecanum4.yaml")   # slot 0: node 1; slot 1: node 2, inverted
-D = CFG.drivers
-DT = 1.0 / D.loop_rate_hz
-BROADCAST = 0   # DriverCommand node value for "all drivers" (DBC comment of DriverCommand)
-
-
-def config(cfg=CFG, protocol_mode: str | None = None, **drivers):
-    """CFG with drivers.* fields (and optionally bus.protocol.setpoints) replaced."""
-    upd = {}
-    if drivers:
-        upd["drivers"] = cfg.drivers.model_copy(update=drivers)
-    if protocol_mode:
-        proto_cfg = cfg.bus.protocol.model_copy(update={"setpoints": protocol_mode})
-        upd["bus"] = cfg.bus.model_copy(update={"protocol": proto_cfg})
-    return cfg.model_copy(update=upd)
-
-
-def packed_codec(slot: int):
-    (c,) = [c for c in P.kind("WheelSetpoints") if f"speed_{slot}" in c.signal_names]
-    return c
-
-
-class Rig:
-    """One driver, its fake bus and its fake motor, stepped in lockstep."""
-
-    def __init__(self, cfg=CFG, slot: int = 0, motor: FirstOrderMotor | None = None, **motor_kw):
-        self.cfg = cfg
-        self.slot = slot
-        self.node_id = cfg.wheels[slot].node_id
-        self.bus = RecordingBus()
-        self.motor = motor or FirstOrderMotor.from_motor(cfg.wheel_motor(slot), **motor_kw)
-        self.drv = MotorDriver(cfg, slot, self.bus, self.motor)
-        self.dt = 1.0 / cfg.drivers.loop_rate_hz
-        self.k = 0
-        self.fb = P.node("DriverFeedback", self.node_id)
-        self.hb = P.node("DriverHeartbeat", self.node_id)
-        self.sp_packed = packed_codec(slot)
-        self.sp_wheel = P.node("WheelSetpoint", self.node_id)
-
-    @property
-    def t(self) -> float:
-        return self.k * self.dt
-
-    # -- frames --------------------------------------------------------------------------------
-    def setpoint(self, speed: float, torque: float = 0.0, mode: str | None = None) -> None:
-        mode = mode or self.cfg.bus.protocol.setpoints
-        if mode == "packed":
-            c = self.sp_packed
-            vals = {n: 0.0 for n in c.signal_names}
-            vals[f"speed_{self.slot}"] = speed
-            vals[f"torque_{self.slot}"] = torque
-            self.bus.inject(c.message(vals, timestamp=self.t))
-        else:
-            self.bus.inject(self.sp_wheel.message({"speed": speed, "torque": torque}, timestamp=self.t))
-
-    def command(self, name: str | int, node: int | None = None) -> None:
-        value = P.value("DriverCommand", "command", name) if isinstance(name, str) else name
-        self.bus.inject(P["DriverCommand"].message(
-            {"node": self.node_id if node is None else node, "command": value}, timestamp=self.t))
-
-    def estop(self) -> None:
-        self.bus.inject(P["EStop"].message({"source": 0}, timestamp=self.t))
-
-    # -- time ----------------------------------------------------------------------------------
-    def step(self, n: int = 1, speed: float | None = None, torque: float = 0.0, each=None) -> None:
-        for _ in range(n):
-            self.motor.step(self.dt)
-            self.k += 1
-            if speed is not None:
-                self.setpoint(speed, torque)
-            t = self.t
-            self.drv.poll(t)
-            self.drv.tick(t)
-            if each is not None:
-                each(self)
-
-    def run(self, seconds: float, **kw) -> None:
-        self.step(round(seconds / self.dt), **kw)
-
-    def run_until(self, cond, max_s: float, **kw) -> float:
-        """Step until cond(rig) holds; return the time it first held (fail after max_s)."""
-        for _ in range(round(max_s / self.dt)):
-            self.step(**kw)
-            if cond(self):
-                return self.t
-        raise AssertionError(f"condition not met within {max_s} s (state {self.drv.state_name}, "
-                             f"errors {self.drv.errors})")
-
-    def enable(self, speed: float = 0.0, settle_s: float = 0.0) -> None:
-        self.command("ENABLE")
-        self.step(speed=speed)
-        assert self.drv.enabled
-        if settle_s:
-            self.run(settle_s, speed=speed)
-
-    # -- observations --------------------------------------------------------------------------
-    def feedback(self) -> list[dict]:
-        return self.bus.decoded(self.fb)
-
-    def heartbeats(self) -> list[dict]:
-        return self.bus.decoded(self.hb)
-
-    def bit(self, name: str) -> int:
-        return self.drv.error_bits[name]
-
-
-@pytest.fixture
-def make_rig():
-    rigs = []
-
-    def make(*args, **kw) -> Rig:
-        r = Rig(*args, **kw)
-        rigs.append(r)
-        return r
-
-    yield make
-    for r in rigs:
-        r.bus.shutdown()
-
-
-@pytest.fixture
-def rig(make_rig) -> Rig:
-    return make_rig()
 
 
 # ============================================================================================ wire
@@ -221,7 +97,7 @@ def test_setpoints_do_not_move_a_disabled_driver_without_auto_enable(rig):
 
 
 def test_auto_enable_closes_the_loop_on_the_first_setpoint(make_rig):
-    rig = make_rig(config(auto_enable=True))
+    rig = make_rig(with_drivers(CFG, auto_enable=True))
     rig.run(0.05)
     assert not rig.drv.enabled
     rig.step(speed=4.0)
@@ -231,7 +107,7 @@ def test_auto_enable_closes_the_loop_on_the_first_setpoint(make_rig):
 
 
 def test_disable_removes_current_at_once_and_wins_over_auto_enable(make_rig):
-    rig = make_rig(config(auto_enable=True))
+    rig = make_rig(with_drivers(CFG, auto_enable=True))
     rig.run(0.3, speed=8.0)
     assert rig.drv.enabled and abs(rig.motor.commanded_a) > 0.0
     rig.command("DISABLE")
@@ -263,7 +139,7 @@ def test_enable_is_refused_while_faulted(rig):
 @pytest.mark.parametrize("speed", [20.0, -12.0])
 def test_after_the_last_setpoint_the_wheel_is_at_zero_and_the_driver_disabled_within_timeout_plus_ramp(
         make_rig, mode, speed):
-    rig = make_rig(config(protocol_mode=mode))
+    rig = make_rig(with_setpoints(CFG, mode))
     rig.enable(speed, settle_s=0.5)
     assert rig.motor.speed_rad_s == pytest.approx(speed, abs=0.1)
     t_last = rig.t
@@ -297,7 +173,7 @@ def test_after_the_last_setpoint_the_wheel_is_at_zero_and_the_driver_disabled_wi
 @pytest.mark.parametrize("mode", ["packed", "per_wheel"])
 @pytest.mark.parametrize("feeder", ["setpoint", "command"])
 def test_every_frame_addressed_to_the_node_feeds_the_watchdog(make_rig, mode, feeder):
-    rig = make_rig(config(protocol_mode=mode))
+    rig = make_rig(with_setpoints(CFG, mode))
     rig.enable(0.0)
     period = int(round(0.8 * D.watchdog_timeout_s / DT))
     for k in range(int(1.0 / DT)):
@@ -312,7 +188,7 @@ def test_every_frame_addressed_to_the_node_feeds_the_watchdog(make_rig, mode, fe
 
 @pytest.mark.parametrize("mode", ["packed", "per_wheel"])
 def test_only_the_configured_setpoint_frame_is_accepted(make_rig, mode):
-    rig = make_rig(config(protocol_mode=mode))
+    rig = make_rig(with_setpoints(CFG, mode))
     other = "per_wheel" if mode == "packed" else "packed"
     rig.enable(0.0)
     rig.run(0.5, each=lambda r: r.setpoint(5.0, mode=other))   # the other framing: not ours
@@ -353,7 +229,7 @@ def test_the_watchdog_bit_is_not_latched_and_enable_clears_it(rig):
 
 
 def test_with_auto_enable_a_resumed_setpoint_stream_re_enables_after_a_watchdog_stop(make_rig):
-    rig = make_rig(config(auto_enable=True))
+    rig = make_rig(with_drivers(CFG, auto_enable=True))
     rig.run(0.3, speed=5.0)
     rig.run(0.3)
     assert rig.drv.state == rig.drv.DISABLED and rig.drv.errors == ("watchdog",)
@@ -382,7 +258,7 @@ def test_enable_during_the_watchdog_ramp_resumes_control(rig):
 
 # ========================================================================================== e-stop
 def test_estop_in_coast_mode_latches_fault_and_cuts_current_inside_the_receive_handler(make_rig):
-    rig = make_rig(config(stop_mode=D.stop_mode.model_copy(update={"estop": "coast"})))
+    rig = make_rig(with_drivers(CFG, stop_mode=D.stop_mode.model_copy(update={"estop": "coast"})))
     rig.enable(10.0, settle_s=0.3)
     assert abs(rig.motor.commanded_a) > 0.0
     rig.estop()
@@ -498,7 +374,7 @@ def test_encoder_loss_needs_a_hard_drive_and_a_turning_rotor(rig, stalled, amps,
 
 @pytest.mark.parametrize("mode", ["packed", "per_wheel"])
 def test_a_speed_setpoint_beyond_the_controllers_wheel_limit_latches_command_out_of_range(make_rig, mode):
-    rig = make_rig(config(protocol_mode=mode))
+    rig = make_rig(with_setpoints(CFG, mode))
     limit = CFG.controller.max_wheel_speed_rad_s      # (not the motor's free speed, which is higher)
     assert limit < CFG.wheel_motor(0).free_speed_rad_s and rig.drv.max_speed_rad_s == limit
     rig.enable(0.0)
@@ -517,7 +393,7 @@ def test_a_speed_setpoint_beyond_the_controllers_wheel_limit_latches_command_out
 
 
 def test_a_range_fault_in_coast_mode_cuts_the_current_inside_the_receive_handler(make_rig):
-    rig = make_rig(config(stop_mode=D.stop_mode.model_copy(update={"command": "coast"})))
+    rig = make_rig(with_drivers(CFG, stop_mode=D.stop_mode.model_copy(update={"command": "coast"})))
     rig.enable(10.0, settle_s=0.3)
     rig.setpoint(40.0)
     rig.drv.poll(rig.t)
@@ -526,7 +402,7 @@ def test_a_range_fault_in_coast_mode_cuts_the_current_inside_the_receive_handler
 
 
 def test_the_configured_max_speed_overrides_the_free_speed(make_rig):
-    rig = make_rig(config(max_speed_rad_s=10.0))   # (below the controller's 25 rad/s)
+    rig = make_rig(with_drivers(CFG, max_speed_rad_s=10.0))   # (below the controller's 25 rad/s)
     rig.enable(9.99, settle_s=0.05)
     assert rig.drv.error == 0
     rig.step(speed=10.05)
@@ -607,7 +483,7 @@ def test_an_inverted_wheel_drives_its_motor_negatively_and_feeds_back_positive(m
 
 
 def test_an_inverted_wheel_feed_forward_torque_reaches_the_motor_negated(make_rig):
-    cfg = config(velocity_kp_nm_s_per_rad=0.0, velocity_ki_nm_per_rad=0.0)
+    cfg = with_drivers(CFG, velocity_kp_nm_s_per_rad=0.0, velocity_ki_nm_per_rad=0.0)
     a, b = make_rig(cfg, slot=0), make_rig(cfg, slot=1)
     m = CFG.wheel_motor(0)
     expected = 1.0 / (m.torque_constant_nm_per_a * m.gear_ratio * m.gear_efficiency)
@@ -701,7 +577,7 @@ def test_the_speed_window_is_speed_window_s_in_whole_ticks_at_any_loop_rate(make
     """The window is a time (the loop's phase margin depends on the lag in seconds, with Kp in SI
     units), rounded to whole ticks and never shorter than one: at 100 Hz the estimator is the
     plain per-tick difference."""
-    rig = make_rig(config(loop_rate_hz=rate_hz, speed_window_s=0.006))
+    rig = make_rig(with_drivers(CFG, loop_rate_hz=rate_hz, speed_window_s=0.006))
     assert rig.drv.speed_window_ticks == ticks
     dt = 1.0 / rate_hz
     assert rig.drv.speed_error_bound_rad_s == pytest.approx(2 * math.pi / rig.drv.counts_per_rev / (ticks * dt))
@@ -825,7 +701,7 @@ def test_feedback_and_heartbeat_go_out_at_their_rates_in_every_state(rig):
 
 
 def test_the_heartbeat_counter_rolls_over(make_rig):
-    rig = make_rig(config(heartbeat_rate_hz=200.0))
+    rig = make_rig(with_drivers(CFG, heartbeat_rate_hz=200.0))
     rig.run(1.5)
     counters = [h["counter"] for h in rig.heartbeats()]
     mod = 1 << rig.hb.signal("counter").length

@@ -23,7 +23,7 @@ from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, ru
 
 from holocart.bus.codec import protocol
 from fakes import FirstOrderMotor
-from test_driver import BROADCAST, DT, Rig, config
+from rigs import BROADCAST, CFG, DT, DriverRig, close_buses, with_drivers
 
 P = protocol()
 N_FRAMES = 100_000
@@ -46,9 +46,9 @@ def _check_invariants(drv, motor, limit: float, known_bits: int) -> None:
 @pytest.mark.parametrize("auto_enable", [False, True])
 def test_random_frames_into_a_running_driver_are_counted_and_never_break_it(auto_enable):
     rng = random.Random(0x401C + auto_enable)
-    cfg = config(auto_enable=auto_enable)
+    cfg = with_drivers(CFG, auto_enable=auto_enable)
     motor = FirstOrderMotor.from_motor(cfg.wheel_motor(0), max_substep_s=DT)
-    rig = Rig(cfg, slot=0, motor=motor)
+    rig = DriverRig(cfg, slot=0, motor=motor)
     rig.bus.sent = type(rig.bus.sent)(maxlen=64)       # bounded recording for a long run
     drv = rig.drv
     limit = cfg.wheel_motor(0).current_limit_a
@@ -140,8 +140,8 @@ class DriverLifecycle(RuleBasedStateMachine):
 
     @initialize(auto=st.booleans(), slot=st.sampled_from([0, 1]))
     def boot(self, auto, slot):
-        cfg = config(auto_enable=auto)
-        self.rig = Rig(cfg, slot=slot, motor=FirstOrderMotor.from_motor(cfg.wheel_motor(slot), max_substep_s=DT))
+        cfg = with_drivers(CFG, auto_enable=auto)
+        self.rig = DriverRig(cfg, slot=slot, motor=FirstOrderMotor.from_motor(cfg.wheel_motor(slot), max_substep_s=DT))
         self.drv = self.rig.drv
         self.auto = self.armed = auto
         self.state = "DISABLED"
@@ -150,8 +150,7 @@ class DriverLifecycle(RuleBasedStateMachine):
         self.limit = self.drv.max_speed_rad_s
 
     def teardown(self):
-        if hasattr(self, "rig"):
-            self.rig.bus.shutdown()
+        close_buses()
 
     # -- rules ---------------------------------------------------------------------------------
     @rule(node=st.sampled_from(["mine", "all", "other"]))

@@ -1,114 +1,23 @@
 """Controller + one MotorDriver per wheel + first-order motors, end to end on one CAN bus.
 
-Runs on the lockstep bus (simulated wire time, arbitration) and, as a cross-check, on
-python-can's `virtual` bus; both under a SimClock and the one Scheduler, in the order the bench
-uses: motors (the plant) first, then the drivers, then the controller, then the host.
+The rig is tests/rigs.py's LockstepRobot. It runs on the lockstep bus (simulated wire time,
+arbitration) and, as a cross-check, on python-can's `virtual` bus; both under a SimClock and the
+one Scheduler, in the order the bench uses: motors (the plant) first, then the drivers, then the
+controller, then the host.
 """
 
 from __future__ import annotations
 
-import itertools
 import math
-from pathlib import Path
 
-import can
 import pytest
 
-from holocart.bus.codec import protocol
-from holocart.firmware.runtime.clock import SimClock
-from holocart.firmware.config import load_robot
-from holocart.firmware.controller.node import MotionController
-from holocart.firmware.driver.node import MotorDriver
-from holocart.firmware.model.kinematics import integrate_pose
-from holocart.firmware.runtime.scheduler import Scheduler
-from fakes import FirstOrderMotor
-
-PROTO = protocol()
-CFG = load_robot(Path(__file__).resolve().parents[1] / "configs" / "mecanum4.yaml")
-_ids = itertools.count()
-
-
-class Robot:
-    """The firmware of one robot on one bus, with first-order motors as the plant."""
-
-    def __init__(self, backend: str, cfg=CFG):
-        self.cfg = cfg
-        self.clock = SimClock()
-        self.channel = f"fw-e2e-{next(_ids)}"
-        self.backend = backend
-        self.buses: list[can.BusABC] = []
-        n = len(cfg.wheels)
-        self.motors = [FirstOrderMotor.from_motor(cfg.wheel_motor(i)) for i in range(n)]
-        self.drivers = [MotorDriver(cfg, i, self._bus(), self.motors[i]) for i in range(n)]
-        self.ctl = MotionController(cfg, self._bus())
-        self.host = self._bus()
-        self.sched = Scheduler(self.clock)
-        self._last_plant = 0.0
-        self.sched.add("plant", cfg.plant.step_s, self._plant)
-        for i, d in enumerate(self.drivers):
-            self.sched.add_node(d, 1.0 / cfg.drivers.loop_rate_hz, name=f"driver{i}")
-        self.sched.add_node(self.ctl, 1.0 / cfg.controller.loop_rate_hz)
-        self.sched.add("host", 1.0 / cfg.bus.protocol.command_rate_hz, self._host)
-        self.sched.add("truth", 1.0 / cfg.controller.loop_rate_hz, self._truth)
-        self.twist = None
-        self.seq = 0
-        # "truth": the pose the wheels' true angles give, integrated every ms
-        self.true_pose = (0.0, 0.0, 0.0)
-        self._true_angles = None
-        self.cmd_pose = (0.0, 0.0, 0.0)
-        self.kin = cfg.kinematics()
-
-    def _bus(self) -> can.BusABC:
-        if self.backend == "lockstep":
-            b = can.Bus(interface="lockstep", channel=self.channel, clock=self.clock.now,
-                        bitrate=self.cfg.bus.bitrate)
-        else:
-            b = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
-        self.buses.append(b)
-        return b
-
-    def shutdown(self):
-        for b in self.buses:
-            b.shutdown()
-
-    def _plant(self, now):
-        dt = now - self._last_plant
-        self._last_plant = now
-        if dt > 0.0:
-            for m in self.motors:
-                m.step(dt)
-
-    def wheel_angles(self):
-        """True wheel angles in the wheel convention (the driver applies `inverted` at the port)."""
-        return [m.angle_rad * (-1.0 if w.inverted else 1.0) for m, w in zip(self.motors, self.cfg.wheels)]
-
-    def _truth(self, now):
-        a = self.wheel_angles()
-        if self._true_angles is not None:
-            d = [x - y for x, y in zip(a, self._true_angles)]
-            self.true_pose = integrate_pose(*self.true_pose, *self.kin.fk(d), 1.0)
-        self._true_angles = a
-        self.cmd_pose = integrate_pose(*self.cmd_pose, *self.ctl.cmd_twist, 1.0 / self.cfg.controller.loop_rate_hz)
-
-    def _host(self, now):
-        if self.twist is not None:
-            self.seq = (self.seq + 1) % 256
-            vx, vy, wz = self.twist
-            self.host.send(PROTO["TwistCommand"].message({"vx": vx, "vy": vy, "wz": wz, "seq": self.seq}))
-
-    def command(self, name):
-        self.host.send(PROTO["ControllerCommand"].message({"command": name}))
-
-    def estop(self):
-        self.host.send(PROTO["EStop"].message({"source": 0}))
-
-    def run(self, dt):
-        self.sched.run_for(dt)
+from rigs import LockstepRobot
 
 
 @pytest.fixture(params=["lockstep", "virtual"])
 def robot(request):
-    r = Robot(request.param)
+    r = LockstepRobot(request.param)
     yield r
     r.shutdown()
 
@@ -203,7 +112,7 @@ def test_estop_latches_everything_and_reset_then_enable_recovers(robot):
 
 def test_lockstep_runs_are_deterministic():
     def run():
-        r = Robot("lockstep")
+        r = LockstepRobot("lockstep")
         try:
             r.command("ENABLE")
             r.twist = (0.4, 0.1, -0.6)
@@ -219,7 +128,7 @@ def test_lockstep_runs_are_deterministic():
 
 def test_acceptance_filters_let_each_node_see_only_its_frames_with_the_same_result():
     def run(filtered: bool):
-        r = Robot("lockstep")
+        r = LockstepRobot("lockstep")
         try:
             if filtered:
                 for node in [r.ctl] + r.drivers:

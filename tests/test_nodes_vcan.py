@@ -14,61 +14,25 @@ nodes get (one cansend frame is also worked out by hand and checked against the 
 verdicts come from the candump capture and its kernel timestamps, never from the test's own
 clock. No fixed sleeps: every wait polls the capture against a deadline (generous: everything is
 slow inside UML); the only sleeps pace the cansend stream. Every process is started through the
-``rig`` fixture, which kills whatever is still running on teardown.
-
-UML: syscalls are slow (~270 us per python-can frame) and one CPU is shared by all processes,
-so the nodes run at 100 Hz (see OVERRIDES) with plain sleeps (``--spin-us 0``), and the
-supervision timeouts that a scheduling hiccup of a starting process could trip are raised
-(feedback timeout 0.2 s, driver watchdog 0.3 s); the feedback-timeout test checks the FAULT
-against the configured value.
+``vcan_rig`` fixture (tests/vcan_rig.py's VcanRig, with the UML timing notes), which kills
+whatever is still running on teardown.
 """
 
 from __future__ import annotations
 
-import bisect
-import math
-import shutil
 import signal
 import socket
 import subprocess
-import sys
 import time
-from collections.abc import Callable
-from pathlib import Path
 
 import pytest
-from vcan_tools import CANDUMP_LINE, can_utils
-
-from holocart.bus.codec import protocol
-from holocart.firmware.config import load_robot
+from vcan_rig import (ALL_NODES, CFG, CONFIG, DRV_ERR, FAULT_BIT, FB_STATE, FB_TIMEOUT_S, FEEDBACK, LOOP_S, P, REPORT_TICKS,
+                      ROOT, SETPOINT_FRAMES, ST, ST_STATE, Capture, VcanRig, controller_ticks, first_state, holocart_cmd,
+                      last_frame_time)
+from vcan_tools import can_utils
 
 pytestmark = pytest.mark.vcan
 
-ROOT = Path(__file__).resolve().parents[1]
-CONFIG = ROOT / "configs" / "mecanum4.yaml"
-
-#: config overrides for UML: 100 Hz loops, a plant step to match, robust supervision timeouts
-OVERRIDES = {
-    "controller.loop_rate_hz": 100,
-    "drivers.loop_rate_hz": 100,
-    "drivers.feedback_rate_hz": 100,
-    "controller.odometry_rate_hz": 50,
-    "controller.state_rate_hz": 50,
-    "plant.step_s": 0.005,
-    "controller.feedback_timeout_s": 0.2,
-    "drivers.watchdog_timeout_s": 0.3,
-    # a coarser encoder: a driver's 16-bit counter then bridges the 50-200 ms stalls a loaded UML
-    # makes (drivers.py loop overrun: at 4096 counts per motor turn only 54 ms can be unwrapped)
-    "motor.encoder_cpr": 512,
-}
-SETS = [f"{k}={v}" for k, v in OVERRIDES.items()]
-#: both nodes pause over host stalls longer than 2 loop periods (`--max-gap-ms`; the drivers'
-#: default): a loaded host stalls all of UML at once, and a world that runs its physics through
-#: the stall on stale currents (or a controller that sees its feedback stop) is the host's doing
-NODE_ARGS = [a for s in SETS for a in ("--set", s)] + ["--spin-us", "0", "--max-gap-ms", "20"]
-
-DEADLINE_S = 30.0           # any single wait (node start-up inside UML takes a few seconds)
-POLL_S = 0.05               # capture polling interval
 REL_TOL = 0.30              # odometry speed vs the commanded speed
 LATERAL_TOL_M = 0.03        # |cross-track| drift allowed (y when driving forward, x when sideways)
 HEADING_TOL_RAD = 0.05
@@ -78,43 +42,7 @@ BACKSTEP_TOL_M = 0.002
 #: drivers' measured speeds, averaged over the settled window, vs their setpoints
 TRACK_REL_TOL, TRACK_ABS_TOL = 0.2, 0.2
 
-# `candump -L` line: "(1700000000.123456) vcan0 123#DEADBEEF"
-
-P = protocol()
-CFG = load_robot(CONFIG, SETS)
 KIN = CFG.kinematics()
-NODE_IDS = [w.node_id for w in CFG.wheels]
-FEEDBACK = [P.node("DriverFeedback", i).name for i in NODE_IDS]
-#: the packed setpoint frames the controller of this robot sends, and the wheel slots in each
-SETPOINT_FRAMES = {
-    c.name: sorted(int(s.rpartition("_")[2]) for s in c.signal_names if s.startswith("speed_"))
-    for c in P.kind("WheelSetpoints")
-    if any(int(s.rpartition("_")[2]) < len(CFG.wheels) for s in c.signal_names if s.startswith("speed_"))
-}
-ST = P["ControllerState"]
-ST_STATE = {name: v for v, name in P.choices("ControllerState", "state").items()}
-FAULT_BIT = P.flags(ST.name, "fault")
-FB_STATE = {name: v for v, name in P.choices(FEEDBACK[0], "state").items()}
-DRV_ERR = P.flags(FEEDBACK[0], "error")
-
-LOOP_S = 1.0 / CFG.controller.loop_rate_hz
-STATE_S = 1.0 / CFG.controller.state_rate_hz
-FB_TIMEOUT_S = CFG.controller.feedback_timeout_s
-#: how many controller ticks (counted on the wire, see controller_ticks) may pass from the tick
-#: that detects a fault to the ControllerState frame that shows it: one state period in ticks,
-#: plus one for the order of the frames within a tick
-REPORT_TICKS = round(STATE_S / LOOP_S) + 1
-#: DriverCommand.node value addressing every driver, from the DBC comment
-ALL_NODES = P.names("DriverCommand", "node")["ALL"]
-
-
-def _holocart() -> list[str]:
-    """The `holocart` console script next to this interpreter (or on PATH), else `python -m sim.cli`."""
-    here = Path(sys.executable).with_name("holocart")
-    if here.exists():
-        return [str(here)]
-    found = shutil.which("holocart")
-    return [found] if found else [sys.executable, "-m", "holocart.sim.cli.main"]
 
 
 def cansend_arg(name: str, **values) -> str:
@@ -123,185 +51,7 @@ def cansend_arg(name: str, **values) -> str:
     return f"{c.frame_id:03X}#{c.encode(values).hex().upper()}"
 
 
-# --- the capture -----------------------------------------------------------------------------------
-
-class Capture:
-    """`candump -L` output (a file, read incrementally): frames as (kernel timestamp, id, data)."""
-
-    def __init__(self, path: Path, alive: Callable[[], None]):
-        self.path = path
-        self.alive = alive          # raises (pytest.fail) if a process of the rig died
-        self.count = 0
-        self.by_id: dict[int, tuple[list[float], list[bytes]]] = {}   # id -> (timestamps, data)
-        self.bad_lines: list[str] = []
-        self._f = None
-        self._buf = b""
-
-    def update(self) -> None:
-        if self._f is None:
-            if not self.path.exists():
-                return
-            self._f = open(self.path, "rb")
-        chunk = self._f.read()
-        if not chunk:
-            return
-        lines = (self._buf + chunk).split(b"\n")
-        self._buf = lines.pop()
-        for raw in lines:
-            line = raw.decode(errors="replace")
-            m = CANDUMP_LINE.match(line)
-            if m is None:
-                if line.strip():
-                    self.bad_lines.append(line)
-                continue
-            ts, data = self.by_id.setdefault(int(m.group(3), 16), ([], []))
-            ts.append(float(m.group(1)))
-            data.append(bytes.fromhex(m.group(4)))
-            self.count += 1
-
-    def close(self) -> None:
-        if self._f is not None:
-            self.update()
-            self._f.close()
-            self._f = None
-
-    def decoded(self, name: str, after: float = -1.0, before: float = math.inf) -> list[tuple[float, dict]]:
-        """(timestamp, {signal: value}) of every `name` frame with after < timestamp < before."""
-        c = P[name]
-        ts, data = self.by_id.get(c.frame_id, ((), ()))
-        out = []
-        for i in range(bisect.bisect_right(ts, after), bisect.bisect_left(ts, before)):
-            assert len(data[i]) == c.length, f"{name} frame with {len(data[i])} bytes at {ts[i]}"
-            out.append((ts[i], c.decode(data[i])))
-        return out
-
-    def wait_for(self, what: str, pred: Callable[[], object], timeout: float = DEADLINE_S):
-        """Poll the capture until pred() is truthy; return its value; fail after timeout."""
-        deadline = time.monotonic() + timeout
-        while True:
-            self.update()
-            got = pred()
-            if got:
-                return got
-            self.alive()
-            if time.monotonic() > deadline:
-                pytest.fail(f"timed out after {timeout} s waiting for {what} "
-                            f"({self.count} frames captured)", pytrace=False)
-            time.sleep(POLL_S)
-
-
-def first_state(cap: Capture, after: float, pred: Callable[[dict], bool]):
-    """First ControllerState frame after `after` that satisfies pred, or None."""
-    return next(((t, v) for t, v in cap.decoded(ST.name, after=after) if pred(v)), None)
-
-
-def last_frame_time(cap: Capture, name: str) -> float | None:
-    got = cap.decoded(name)
-    return got[-1][0] if got else None
-
-
-# --- the rig: candump, drivers, controller, host tools ----------------------------------------------
-
-class Rig:
-    def __init__(self, channel: str, tmp: Path):
-        self.channel = channel
-        self.bus = f"socketcan:{channel}"
-        self.tmp = tmp
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.logs: dict[str, Path] = {}
-        self.stopped: set[str] = set()   # processes the test ended on purpose
-        self.cap = Capture(tmp / "capture.log", self.check_alive)
-
-    def spawn(self, name: str, argv: list[str], stdout: Path | None = None) -> subprocess.Popen:
-        log = self.tmp / f"{name}.log"
-        self.logs[name] = log
-        with open(stdout or log, "wb") as out, open(log, "ab") as err:
-            p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out,
-                                 stderr=subprocess.STDOUT if stdout is None else err, cwd=ROOT)
-        self.procs[name] = p
-        return p
-
-    def output(self, name: str) -> str:
-        try:
-            return self.logs[name].read_text(errors="replace")
-        except (KeyError, OSError):
-            return ""
-
-    def check_alive(self) -> None:
-        for name, p in self.procs.items():
-            if p.poll() is not None and name not in self.stopped:
-                pytest.fail(f"{name} exited with {p.returncode}:\n{self.output(name)[-3000:]}", pytrace=False)
-
-    def start(self, drivers: bool = True, controller_sets: tuple[str, ...] = ()) -> None:
-        """candump, then the nodes; returns once the capture shows each node's periodic frames.
-        controller_sets: more `--set` overrides for the controller alone."""
-        self.spawn("candump", [can_utils("candump"), "-L", self.channel], stdout=self.cap.path)
-        if drivers:
-            self.spawn("drivers", _holocart() + ["drivers", str(CONFIG), "--bus", self.bus] + NODE_ARGS)
-        extra = [a for s in controller_sets for a in ("--set", s)]
-        self.spawn("controller", _holocart() + ["controller", str(CONFIG), "--bus", self.bus] + NODE_ARGS + extra)
-        need = [ST.name, *SETPOINT_FRAMES] + (FEEDBACK if drivers else [])
-        ids = {P[n].frame_id for n in need}
-        self.cap.wait_for(f"the nodes' frames {need}", lambda: ids <= self.cap.by_id.keys())
-
-    def cli(self, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
-        r = subprocess.run(_holocart() + list(args), stdin=subprocess.DEVNULL, capture_output=True,
-                           text=True, timeout=timeout, cwd=ROOT)
-        assert r.returncode == 0, f"holocart {' '.join(args)} -> {r.returncode}:\n{r.stdout}\n{r.stderr}"
-        assert "Traceback" not in r.stderr, r.stderr
-        return r
-
-    def stop(self, name: str, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
-        """Signal one process and wait for it; returns its exit code."""
-        p = self.procs[name]
-        self.stopped.add(name)
-        if p.poll() is None:
-            p.send_signal(sig)
-            try:
-                p.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-                pytest.fail(f"{name} did not stop within {timeout} s of signal {sig}", pytrace=False)
-        return p.returncode
-
-    def stop_capture(self) -> None:
-        if "candump" in self.procs:
-            rc = self.stop("candump", signal.SIGINT)  # candump flushes its output on SIGINT
-            assert rc == 0, f"candump exited with {rc}: {self.output('candump')}"
-        self.cap.close()
-        assert not self.cap.bad_lines, f"unparsed candump lines: {self.cap.bad_lines[:5]}"
-
-    def close(self) -> None:
-        for name, p in self.procs.items():
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT if name == "candump" else signal.SIGTERM)
-        for p in self.procs.values():
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-        self.cap.close()
-
-
-@pytest.fixture
-def rig(vcan_channel: str, tmp_path: Path):
-    r = Rig(vcan_channel, tmp_path)
-    try:
-        yield r
-    finally:
-        r.close()
-
-
 # --- checks shared by the drives -----------------------------------------------------------------
-
-def controller_ticks(cap: Capture, t0: float, t1: float) -> int:
-    """Controller ticks in (t0, t1), counted on the wire: every tick sends one frame of each
-    setpoint group. A late or stalled controller skips slots and sends fewer, so a bound on this
-    count is a bound on the controller's own ticks, not on this machine's speed."""
-    return len(cap.decoded(next(iter(SETPOINT_FRAMES)), t0, t1))
-
 
 def check_setpoints(cap: Capture, t0: float, t1: float, expected: list[float]) -> int:
     """Every setpoint frame in (t0, t1) carries `expected` (rad/s per slot) within one wire LSB.
@@ -364,20 +114,20 @@ def settle_time(vx: float, vy: float) -> float:
 
 # --- issue 4: the nodes as separate processes, driven by `holocart twist` -----------------------------
 
-def test_nodes_in_separate_processes_drive_a_twist(rig: Rig) -> None:
+def test_nodes_in_separate_processes_drive_a_twist(vcan_rig: VcanRig) -> None:
     vx, for_s, rate = 0.3, 2.0, 20.0
-    rig.start(drivers=True)
-    r = rig.cli("twist", f"{vx}", "0", "0", "--for", f"{for_s:g}", "--bus", rig.bus, "--rate", f"{rate:g}")
+    vcan_rig.start(drivers=True)
+    r = vcan_rig.cli("twist", f"{vx}", "0", "0", "--for", f"{for_s:g}", "--bus", vcan_rig.bus, "--rate", f"{rate:g}")
     assert "(0 failed)" in r.stderr, r.stderr
-    cap = rig.cap
+    cap = vcan_rig.cap
     tw_end = cap.wait_for("the last TwistCommand", lambda: last_frame_time(cap, "TwistCommand"))
     # the stream is over: wait until the controller reports the command timeout (the robot stops)
     cap.wait_for("ControllerState.cmd_timeout after the stream",
                  lambda: first_state(cap, tw_end, lambda v: v["cmd_timeout"] == 1))
     for name in ("controller", "drivers"):  # a clean exit on SIGTERM
-        assert rig.stop(name) == 0, rig.output(name)
-        assert "Traceback" not in rig.output(name), rig.output(name)
-    rig.stop_capture()
+        assert vcan_rig.stop(name) == 0, vcan_rig.output(name)
+        assert "Traceback" not in vcan_rig.output(name), vcan_rig.output(name)
+    vcan_rig.stop_capture()
 
     # the host's frames
     enables = cap.decoded("ControllerCommand")
@@ -416,7 +166,7 @@ def test_nodes_in_separate_processes_drive_a_twist(rig: Rig) -> None:
 
 # --- issue 6: raw cansend only; then the drivers die ---------------------------------------------------
 
-def test_cansend_drive_sideways_then_driver_loss_faults(rig: Rig) -> None:
+def test_cansend_drive_sideways_then_driver_loss_faults(vcan_rig: VcanRig) -> None:
     cansend = can_utils("cansend")
     # 12.5 Hz: each cansend start costs ~16 ms of UML's single CPU, which the nodes need too. How
     # evenly this test's own process starts come is the machine's business, not the controller's:
@@ -429,9 +179,9 @@ def test_cansend_drive_sideways_then_driver_loss_faults(rig: Rig) -> None:
     assert cansend_arg("TwistCommand", vx=0.0, vy=0.2, wz=0.0, frame="BODY", seq=1) == "100#0000C80000000001"
     enable = cansend_arg("ControllerCommand", command="ENABLE")
 
-    rig.start(drivers=True, controller_sets=(f"controller.command_timeout_s={cmd_timeout_s}",))
-    cap = rig.cap
-    subprocess.run([cansend, rig.channel, enable], check=True, timeout=30)
+    vcan_rig.start(drivers=True, controller_sets=(f"controller.command_timeout_s={cmd_timeout_s}",))
+    cap = vcan_rig.cap
+    subprocess.run([cansend, vcan_rig.channel, enable], check=True, timeout=30)
     t_enable = cap.wait_for("the ENABLE frame", lambda: last_frame_time(cap, "ControllerCommand"))
     t_active, _ = cap.wait_for("ControllerState ACTIVE", lambda: first_state(
         cap, t_enable, lambda v: v["state"] == ST_STATE["ACTIVE"]))
@@ -440,21 +190,21 @@ def test_cansend_drive_sideways_then_driver_loss_faults(rig: Rig) -> None:
     for k in range(n):  # one cansend process per frame, paced at `rate`
         time.sleep(max(0.0, start + k / rate - time.monotonic()))
         frame = cansend_arg("TwistCommand", vx=0.0, vy=vy, wz=0.0, frame="BODY", seq=(k + 1) & 0xFF)
-        subprocess.run([cansend, rig.channel, frame], check=True, timeout=30)
+        subprocess.run([cansend, vcan_rig.channel, frame], check=True, timeout=30)
     cap.wait_for(f"{n} TwistCommand frames", lambda: len(cap.decoded("TwistCommand")) >= n)
     twists = cap.decoded("TwistCommand")
     t_first, t_last = twists[0][0], twists[-1][0]
     cap.wait_for("ControllerState echoing the last seq",
                  lambda: first_state(cap, t_last, lambda v: v["last_seq"] == n & 0xFF))
-    rig.check_alive()
+    vcan_rig.check_alive()
 
-    rig.stop("drivers", signal.SIGKILL)
+    vcan_rig.stop("drivers", signal.SIGKILL)
     t_fault, fault = cap.wait_for("ControllerState FAULT", lambda: first_state(
         cap, t_last, lambda v: v["state"] == ST_STATE["FAULT"]))
     # a few more state frames: the FAULT is latched and nothing else happens
     cap.wait_for("state frames after the FAULT", lambda: len(cap.decoded(ST.name, t_fault)) >= 5)
-    assert rig.stop("controller") == 0, rig.output("controller")
-    rig.stop_capture()
+    assert vcan_rig.stop("controller") == 0, vcan_rig.output("controller")
+    vcan_rig.stop_capture()
 
     # the stream: as sent, every frame in order; the controller never timed it out and stayed
     # ACTIVE without a fault until the kill
@@ -501,12 +251,12 @@ def test_cansend_drive_sideways_then_driver_loss_faults(rig: Rig) -> None:
 
 # --- holocart estop / reset ------------------------------------------------------------------------
 
-def test_estop_and_reset_commands(rig: Rig) -> None:
-    rig.start(drivers=True)
-    cap = rig.cap
+def test_estop_and_reset_commands(vcan_rig: VcanRig) -> None:
+    vcan_rig.start(drivers=True)
+    cap = vcan_rig.cap
     estop_bit = FAULT_BIT["ESTOP"]
 
-    rig.cli("estop", "--bus", rig.bus)
+    vcan_rig.cli("estop", "--bus", vcan_rig.bus)
     t_estop = cap.wait_for("the EStop frame", lambda: last_frame_time(cap, "EStop"))
     t_fault, v = cap.wait_for("ControllerState FAULT with the e-stop bit", lambda: first_state(
         cap, t_estop, lambda v: v["state"] == ST_STATE["FAULT"] and v["fault"] & estop_bit))
@@ -517,7 +267,7 @@ def test_estop_and_reset_commands(rig: Rig) -> None:
             for _, v in cap.decoded(n, t_estop))
         for n in FEEDBACK))
 
-    rig.cli("reset", "--bus", rig.bus)
+    vcan_rig.cli("reset", "--bus", vcan_rig.bus)
     resets = cap.wait_for("the RESET frame", lambda: cap.decoded("ControllerCommand"))
     t_reset, cmd = resets[-1]
     assert cmd["command"] == P.value("ControllerCommand", "command", "RESET")
@@ -528,7 +278,7 @@ def test_estop_and_reset_commands(rig: Rig) -> None:
         any(v["state"] == FB_STATE["DISABLED"] and v["error"] == 0 for _, v in cap.decoded(n, t_reset))
         for n in FEEDBACK))
     cap.wait_for("state frames after the reset", lambda: len(cap.decoded(ST.name, t_back)) >= 5)
-    rig.stop_capture()
+    vcan_rig.stop_capture()
 
     states = cap.decoded(ST.name)
     assert all(v["state"] == ST_STATE["INACTIVE"] and v["fault"] == 0 for t, v in states if t < t_estop)
@@ -555,7 +305,7 @@ def test_estop_and_reset_commands(rig: Rig) -> None:
 def test_missing_interface_is_a_one_line_error(vcan_channel: str) -> None:
     with pytest.raises(OSError):
         socket.if_nametoindex("nonexistent0")
-    r = subprocess.run(_holocart() + ["controller", str(CONFIG), "--bus", "socketcan:nonexistent0"],
+    r = subprocess.run(holocart_cmd() + ["controller", str(CONFIG), "--bus", "socketcan:nonexistent0"],
                        stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert r.returncode == 2, (r.returncode, r.stderr)
     lines = r.stderr.strip().splitlines()

@@ -2,9 +2,9 @@
 faults that brake, id clashes that are seen, loop stalls that never corrupt the encoder count,
 and the documented recovery (RESET + ENABLE back to back) that really recovers.
 
-Controller tests use the controller rig of test_controller (FakeDrivers on a RecordingBus under a
-SimClock); driver tests the driver rig of test_driver (a first-order motor on a fake port); whole
-robot tests the bench in lockstep through `holocart run`.
+Controller tests use tests/rigs.py's ControllerRig (FakeDrivers on a RecordingBus under a
+SimClock); driver tests its DriverRig (a first-order motor on a fake port; fixture `make_rig`);
+whole robot tests the bench in lockstep through `holocart run`.
 """
 
 from __future__ import annotations
@@ -20,12 +20,9 @@ from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
 
 from holocart.bus.codec import protocol
+from holocart.firmware.driver.node import STOP_SETTLE_S
 from holocart.sim.cli.main import main
-from test_controller import CFG as CTL_CFG
-from test_controller import Rig as CtlRig
-from test_controller import _open_buses
-from test_driver import CFG as DRV_CFG
-from test_driver import D, DT, STOP_SETTLE_S, Rig as DrvRig, config
+from rigs import CFG, D, DT, ControllerRig, DriverRig, close_buses, with_drivers
 
 PROTO = protocol()
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,20 +32,13 @@ DCMD = {v: k for k, v in PROTO.choices("DriverCommand", "command").items()}
 DCMD_NAME = PROTO.choices("DriverCommand", "command")
 
 
-@pytest.fixture(autouse=True)
-def _shutdown_controller_rig_buses():
-    yield
-    while _open_buses:
-        _open_buses.pop().shutdown()
-
-
-def driver_commands(rig: CtlRig) -> list[str]:
+def driver_commands(rig: ControllerRig) -> list[str]:
     return [DCMD_NAME[d["command"]] for d in rig.drv.decoded("DriverCommand")]
 
 
 # ==================================================== 1. an e-stop wins over what came before it
 def test_an_estop_after_reset_and_enable_in_the_same_poll_keeps_the_robot_latched():
-    r = CtlRig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.stream(0.5, 0.0, 0.0)
     r.run(0.3)
@@ -70,7 +60,7 @@ def test_an_estop_after_reset_and_enable_in_the_same_poll_keeps_the_robot_latche
 
 
 def test_commands_after_the_estop_in_the_same_poll_still_apply_in_order():
-    r = CtlRig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.run(0.1)
     r.estop()
@@ -87,20 +77,19 @@ class ControllerPollOrder(RuleBasedStateMachine):
     """Frames in one poll act as if applied one by one in arrival order, except that an e-stop
     voids every lifecycle command before it (they never reach the drivers).
 
-    The model is the transition table of firmware/controller.py, applied sequentially, with the
-    DriverCommand side effects of each transition."""
+    The model is the transition table of holocart.firmware.controller.lifecycle, applied in
+    order, with the DriverCommand side effects of each transition."""
 
     @initialize()
     def boot(self):
-        self.rig = CtlRig()
+        self.rig = ControllerRig()
         self.rig.stream(0.3, 0.0, 0.1)
         self.rig.run(0.05)
         self.state = "INACTIVE"
         self.seen = 0
 
     def teardown(self):
-        while _open_buses:
-            _open_buses.pop().shutdown()
+        close_buses()
 
     @rule(batch=st.lists(st.sampled_from(_ITEMS), min_size=1, max_size=7))
     def one_poll(self, batch):
@@ -164,13 +153,12 @@ class DriverPollOrder(RuleBasedStateMachine):
 
     @initialize()
     def boot(self):
-        self.rig = DrvRig()
+        self.rig = DriverRig()
         self.state = "DISABLED"
         self.errors: set[str] = set()
 
     def teardown(self):
-        if hasattr(self, "rig"):
-            self.rig.bus.shutdown()
+        close_buses()
 
     @rule(batch=st.lists(st.sampled_from(("ESTOP", "CLEAR_ERRORS", "ENABLE", "DISABLE", "SETPOINT")),
                          min_size=1, max_size=7))
@@ -232,33 +220,21 @@ def test_one_rogue_out_of_range_setpoint_brakes_the_robot_instead_of_letting_it_
 def test_hardware_faults_always_coast():
     with pytest.raises(Exception, match="stop_mode.hardware"):
         from holocart.firmware.config import validate, RobotConfig
-        data = DRV_CFG.model_dump()
+        data = CFG.model_dump()
         data["drivers"]["stop_mode"]["hardware"] = "ramp"
         validate(RobotConfig, data, "robot.yaml")
 
 
 def test_a_watchdog_stop_can_coast_when_configured(make_rig):
-    rig = make_rig(config(stop_mode=D.stop_mode.model_copy(update={"watchdog": "coast"})))
+    rig = make_rig(with_drivers(CFG, stop_mode=D.stop_mode.model_copy(update={"watchdog": "coast"})))
     rig.enable(10.0, settle_s=0.3)
     rig.run(D.watchdog_timeout_s + 2 * DT)       # silence: the watchdog expires
     assert rig.drv.state_name == "DISABLED" and rig.drv.errors == ("watchdog",)
     assert rig.motor.commanded_a == 0.0 and abs(rig.motor.speed_rad_s) > 5.0   # rolling on
 
 
-@pytest.fixture
-def make_rig():
-    rigs = []
-
-    def make(*a, **kw):
-        rigs.append(DrvRig(*a, **kw))
-        return rigs[-1]
-    yield make
-    for r in rigs:
-        r.bus.shutdown()
-
-
 def test_a_latched_fault_braking_along_the_ramp_still_cuts_torque_on_a_hardware_fault(make_rig):
-    rig = make_rig(config(stop_ramp_rad_s2=20.0, overcurrent_time_s=0.05))   # a long, gentle stop
+    rig = make_rig(with_drivers(CFG, stop_ramp_rad_s2=20.0, overcurrent_time_s=0.05))   # a long, gentle stop
     rig.enable(10.0, settle_s=0.3)
     rig.estop()
     rig.step()
@@ -271,7 +247,7 @@ def test_a_latched_fault_braking_along_the_ramp_still_cuts_torque_on_a_hardware_
 
 # =============================================================== 3. id clashes, limits, frames
 def test_a_frame_with_the_controllers_own_id_from_another_node_faults_it_and_quick_stops_the_drivers():
-    r = CtlRig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.stream(0.4, 0.0, 0.0)
     r.run(0.5)
@@ -327,7 +303,7 @@ def test_spoofed_in_range_setpoints_stop_the_whole_robot(tmp_path, capsys):
 
 
 def test_fd_frames_are_refused_even_with_a_valid_payload():
-    r = CtlRig()
+    r = ControllerRig()
     r.bus.inject(can.Message(arbitration_id=PROTO["ControllerCommand"].frame_id, data=b"\x01",
                              is_extended_id=False, is_fd=True))
     r.run(0.05)
@@ -398,8 +374,8 @@ def test_a_gap_shorter_than_the_limit_is_only_a_late_tick(make_rig):
 def test_the_gap_limit_follows_the_counter_width_and_the_top_speed():
     from holocart.firmware.driver.node import GAP_SPEED_MARGIN
 
-    rig = DrvRig()
-    m = DRV_CFG.wheel_motor(0)
+    rig = DriverRig()
+    m = CFG.wheel_motor(0)
     half_turn_rad = (1 << (rig.motor.counter_bits - 1)) * 2 * math.pi / m.counts_per_wheel_rev
     top = GAP_SPEED_MARGIN * max(m.free_speed_rad_s, rig.drv.max_speed_rad_s)
     assert rig.drv.max_gap_s == pytest.approx(half_turn_rad / top)
@@ -414,7 +390,7 @@ def test_reset_and_enable_back_to_back_bring_the_robot_back_after_an_estop(tmp_p
 
 
 def test_a_driver_error_that_persists_after_the_activation_still_faults_the_controller():
-    r = CtlRig()
+    r = ControllerRig()
     r.command("ENABLE")
     r.run(0.1)
     r.estop()
@@ -426,7 +402,7 @@ def test_a_driver_error_that_persists_after_the_activation_still_faults_the_cont
     r.command("ENABLE")
     r.run(0.03)
     assert r.state == "ACTIVE"                     # within the grace: may be stale feedback
-    r.run(CTL_CFG.controller.feedback_timeout_s)
+    r.run(CFG.controller.feedback_timeout_s)
     assert r.state == "FAULT" and "driver_error" in r.ctl.faults
 
 

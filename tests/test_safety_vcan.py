@@ -3,7 +3,7 @@
 The controller and the drivers run as `holocart controller` / `holocart drivers` processes; a third
 python-can process sends (1) in-range setpoints with the controller's own id while the robot
 drives, then (2) a short flood of garbage. Verdicts come from the `candump -L` capture (see
-test_nodes_vcan.py for the rig and the UML timing notes).
+tests/vcan_rig.py for the rig and the UML timing notes).
 """
 
 from __future__ import annotations
@@ -14,8 +14,7 @@ import textwrap
 
 import pytest
 
-from test_nodes_vcan import (CFG, FAULT_BIT, FB_STATE, FEEDBACK, P, REPORT_TICKS, ST, ST_STATE, Rig,
-                             first_state, rig)  # noqa: F401 (fixture)
+from vcan_rig import CFG, FAULT_BIT, FB_STATE, FEEDBACK, P, REPORT_TICKS, ST, ST_STATE, VcanRig, first_state, holocart_cmd
 
 pytestmark = pytest.mark.vcan
 
@@ -63,17 +62,17 @@ def decoded(cap, name: str, after: float = -1.0, before: float = float("inf")) -
     return [(t, c.decode(d)) for t, d in zip(ts, data) if after < t < before and len(d) == c.length]
 
 
-def third_node(rig: Rig, *args: str, timeout: float = 120.0) -> int:
+def third_node(rig: VcanRig, *args: str, timeout: float = 120.0) -> int:
     r = subprocess.run([sys.executable, "-c", THIRD, rig.channel, *args], capture_output=True, text=True,
                        timeout=timeout)
     assert r.returncode == 0, r.stderr
     return int(r.stdout.strip())
 
 
-def test_spoofed_setpoints_then_a_flood_leave_the_robot_at_rest_and_every_node_running(rig: Rig) -> None:
-    rig.start(drivers=True)
-    cap = rig.cap
-    twist = rig.spawn("twist", [*rig_holocart(), "twist", "0.3", "0", "0", "--for", "60", "--bus", rig.bus,
+def test_spoofed_setpoints_then_a_flood_leave_the_robot_at_rest_and_every_node_running(vcan_rig: VcanRig) -> None:
+    vcan_rig.start(drivers=True)
+    cap = vcan_rig.cap
+    twist = vcan_rig.spawn("twist", [*holocart_cmd(), "twist", "0.3", "0", "0", "--for", "60", "--bus", vcan_rig.bus,
                                 "--rate", "20"])
     assert twist.poll() is None
     t_active, _ = cap.wait_for("ControllerState ACTIVE", lambda: first_state(
@@ -83,7 +82,7 @@ def test_spoofed_setpoints_then_a_flood_leave_the_robot_at_rest_and_every_node_r
     # 1. in-range setpoints (10 rad/s on slots 0 and 1) with the controller's own id, 100 Hz, 1.5 s
     sp = P["WheelSetpoints_0"]
     data = sp.encode({"speed_0": 10.0, "speed_1": 10.0}).hex()
-    sent = third_node(rig, "spoof", "1.5", f"{sp.frame_id:x}", data, "0.01")
+    sent = third_node(vcan_rig, "spoof", "1.5", f"{sp.frame_id:x}", data, "0.01")
     assert sent > 50
     t_spoof = cap.wait_for("a spoofed frame", lambda: next(
         (t for t, v in cap.decoded(sp.name) if abs(v["speed_0"] - 10.0) < 1e-9), None))
@@ -104,17 +103,17 @@ def test_spoofed_setpoints_then_a_flood_leave_the_robot_at_rest_and_every_node_r
         assert late, f"no {name} frames while the spoofer was still sending"
         assert all(abs(v["speed"]) < 0.2 and v["state"] == FB_STATE["DISABLED"] for _, v in late), \
             f"{name}: {[v for _, v in late if abs(v['speed']) >= 0.2][:3]}"
-    rig.stop("twist")
+    vcan_rig.stop("twist")
 
     # 2. a short flood of garbage: afterwards every node still runs and the robot is at rest
     ids = ",".join(f"{c.frame_id:x}" for c in P if c.length > 0)
     before = decoded(cap, ST.name)[-1]
-    n = third_node(rig, "flood", "1.5", ids)
+    n = third_node(vcan_rig, "flood", "1.5", ids)
     assert n > 500
     t_flood_end = cap.wait_for("frames after the flood", lambda: decoded(cap, ST.name)[-1][0])
     cap.wait_for("two seconds of frames after the flood",
                  lambda: (decoded(cap, ST.name)[-1][0] or 0) > t_flood_end + 2.0)
-    rig.check_alive()
+    vcan_rig.check_alive()
     for name in FEEDBACK:   # never a made-up speed from an aliased encoder count
         frames = decoded(cap, name, t_fault + settle)
         assert frames and all(abs(v["speed"]) < 0.2 for _, v in frames), \
@@ -124,29 +123,23 @@ def test_spoofed_setpoints_then_a_flood_leave_the_robot_at_rest_and_every_node_r
     assert any(v["rejected"] != before[1]["rejected"] for _, v in states)
     assert all(v["state"] == ST_STATE["FAULT"] for _, v in states)
     for name in ("controller", "drivers"):
-        assert rig.stop(name) == 0, rig.output(name)
-        assert "Traceback" not in rig.output(name), rig.output(name)
-    rig.stop_capture()
-    assert CFG.controller.loop_rate_hz == 100   # (the UML overrides of test_nodes_vcan)
+        assert vcan_rig.stop(name) == 0, vcan_rig.output(name)
+        assert "Traceback" not in vcan_rig.output(name), vcan_rig.output(name)
+    vcan_rig.stop_capture()
+    assert CFG.controller.loop_rate_hz == 100   # (the UML overrides of vcan_rig)
 
 
-def rig_holocart() -> list[str]:
-    from test_nodes_vcan import _holocart
-
-    return _holocart()
-
-
-def test_reset_enable_after_an_estop_brings_the_robot_back(rig: Rig) -> None:
+def test_reset_enable_after_an_estop_brings_the_robot_back(vcan_rig: VcanRig) -> None:
     """`holocart reset --enable` sends RESET and ENABLE back to back: the drivers' feedback sent
     before they saw CLEAR_ERRORS still says FAULT, and must not re-latch the controller."""
-    rig.start(drivers=True)
-    cap = rig.cap
-    rig.cli("twist", "0.2", "0", "0", "--for", "0.5", "--bus", rig.bus, "--rate", "20")
-    rig.cli("estop", "--bus", rig.bus)
+    vcan_rig.start(drivers=True)
+    cap = vcan_rig.cap
+    vcan_rig.cli("twist", "0.2", "0", "0", "--for", "0.5", "--bus", vcan_rig.bus, "--rate", "20")
+    vcan_rig.cli("estop", "--bus", vcan_rig.bus)
     t_estop = cap.wait_for("the EStop frame", lambda: next((t for t, _ in cap.decoded("EStop")), None))
     cap.wait_for("every driver in FAULT", lambda: all(
         any(v["state"] == FB_STATE["FAULT"] for _, v in cap.decoded(n, t_estop)) for n in FEEDBACK))
-    rig.cli("reset", "--enable", "--bus", rig.bus)
+    vcan_rig.cli("reset", "--enable", "--bus", vcan_rig.bus)
     cmds = cap.wait_for("RESET and ENABLE", lambda: (lambda c: c if len(c) >= 3 else None)(
         cap.decoded("ControllerCommand")))
     t_enable = cmds[-1][0]
@@ -160,4 +153,4 @@ def test_reset_enable_after_an_estop_brings_the_robot_back(rig: Rig) -> None:
     assert all(v["state"] == ST_STATE["ACTIVE"] and v["fault"] == 0 for _, v in after), after[:3]
     for name in FEEDBACK:
         assert cap.decoded(name, t_active + 0.5)[-1][1]["state"] == FB_STATE["ENABLED"]
-    rig.stop_capture()
+    vcan_rig.stop_capture()

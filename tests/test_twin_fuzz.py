@@ -23,7 +23,7 @@ from holocart.firmware.config import load_robot
 from holocart.firmware.controller.node import MotionController
 from holocart.firmware.driver.node import MotorDriver
 from fakes import FirstOrderMotor, RecordingBus
-from test_controller import FakeDrivers
+from rigs import FakeDrivers
 
 ROOT = Path(__file__).resolve().parents[1]
 DB = cantools.database.load_file(str(ROOT / "bus" / "holocart.dbc"))
