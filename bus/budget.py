@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from holocart.bus.bits import stuffed_bounds
+from holocart.bus.codec import protocol
 
 #: worst-case load above which a budget warns (the design limit of the reference robot)
 WARN_PCT = 70.0
@@ -71,7 +72,6 @@ def _config_value(cfg: Any, path: str) -> float:
 def static_budget(cfg: Any, proto: Any = None) -> Budget:
     """The static bus budget of a RobotConfig (rates from the config, frames from the DBC)."""
     if proto is None:
-        from holocart.bus.codec import protocol
 
         proto = protocol()
     node_ids = {w.node_id for w in cfg.wheels}

@@ -16,7 +16,8 @@ Rules the codecs apply (all read from the DBC):
   (scale 1 and offset 0, or integer scale and offset) decode to ``int``, others to ``float``.
   Enumerated signals decode to their raw ``int`` (like ``decode_choices=False``).
 * out-of-range values (outside the signal's DBC ``[min|max]``, or NaN) saturate to the range and
-  set ``codec.saturated`` (and count in ``codec.saturations``); values never wrap ...
+  are reported by the ``*_checked`` encoders, which return the flag with the frame; values never
+  wrap ...
 * ... except signals with the DBC signal attribute ``HcWrap = 1`` (DriverFeedback ``position``,
   a 24-bit counter): those are encoded modulo 2^length and never count as saturated.
 * unused bits are 0 (cantools ``padding=False``).
@@ -30,7 +31,6 @@ from __future__ import annotations
 
 import functools
 import re
-import types
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -162,7 +162,7 @@ def _compile(msg: Any, specs: Sequence[SignalSpec]) -> tuple[Any, Any, str]:
     ns: dict[str, Any] = {"_clip": _clip, "_lin_int": _lin_int}
     unpack = f"    {', '.join(names)}{',' if len(names) == 1 else ''} = values" if specs else ""
     checks, le_terms, be_terms = [], [], []
-    slow = ["def _encode_sat(self, values, _round=round):", unpack, "    s = False"]
+    slow = ["def _encode_sat(values, _round=round):", unpack, "    s = False"]
     for i, sp in enumerate(specs):
         v = names[i]
         if sp.is_int and (sp.scale != 1 or sp.offset != 0):
@@ -191,16 +191,14 @@ def _compile(msg: Any, specs: Sequence[SignalSpec]) -> tuple[Any, Any, str]:
         be = " | ".join(t[k] for t in be_terms)
         return f"(({le}) | int.from_bytes(({be}).to_bytes({L}, 'big'), 'little')).to_bytes({L}, 'little')"
 
-    slow += ["    self.saturated = s", "    if s: self.saturations += 1", f"    return {packed(1)}"]
-    fast = ["def encode_seq(self, values, _round=round, _encode_sat=_encode_sat):", unpack]
+    slow += [f"    return {packed(1)}, s"]
+    fast = ["def encode_seq_checked(values, _round=round, _encode_sat=_encode_sat):", unpack]
     if checks:
         fast.append(f"    if {' and '.join(checks)}:")
-        fast.append("        self.saturated = False")
-        fast.append(f"        return {packed(0)}")
-        fast.append("    return _encode_sat(self, values)")
+        fast.append(f"        return {packed(0)}, False")
+        fast.append("    return _encode_sat(values)")
     else:
-        fast.append("    self.saturated = False")
-        fast.append(f"    return {packed(0)}")
+        fast.append(f"    return {packed(0)}, False")
 
     dec = ["def decode_seq(data):"]
     if any(sp.byte_order == "little_endian" for sp in specs):
@@ -224,16 +222,16 @@ def _compile(msg: Any, specs: Sequence[SignalSpec]) -> tuple[Any, Any, str]:
     dec.append(f"    return ({', '.join(outs)}{',' if len(outs) == 1 else ''})")
     src = "\n\n".join("\n".join(x for x in part if x) for part in (slow, fast, dec)) + "\n"
     exec(compile(src, f"<holocart codec {msg.name}>", "exec"), ns)  # noqa: S102 - generated from the DBC
-    return ns["encode_seq"], ns["decode_seq"], src
+    return ns["encode_seq_checked"], ns["decode_seq"], src
 
 
 class MessageCodec:
     """Encoder/decoder of one DBC message.
 
     Fast path: :meth:`encode_seq` / :meth:`decode_seq` take/return values in :attr:`signal_names`
-    order. ``saturated`` tells whether the last encode saturated any signal; ``saturations``
-    counts saturating encodes. A codec instance is shared (``protocol()`` is cached): the flag is
-    per codec, read it right after your own encode.
+    order. :meth:`encode_seq_checked` and :meth:`message_seq_checked` also return whether a value
+    had to be saturated to its range: the result of an encode is returned, never stored on the
+    codec, which is shared (``protocol()`` is cached).
     """
 
     def __init__(self, msg: Any, wrap_default: int = 0):
@@ -255,18 +253,20 @@ class MessageCodec:
         self.index: int | None = int(m["n"]) if m else None
         #: DBC attributes (HcRate, HcIndex, HcProtocol, GenMsgCycleTime ...) as plain values
         self.attributes: dict[str, Any] = _message_attributes(msg)
-        self.saturated: bool = False
-        self.saturations: int = 0
         self._defaults = tuple(0 for _ in self.signals)
         self._index = {n: i for i, n in enumerate(self.signal_names)}
         enc, dec, self.source = _compile(msg, self.signals)
-        self.encode_seq = types.MethodType(enc, self)
-        self.decode_seq = dec
+        self.encode_seq_checked = enc   # type: ignore[method-assign]
+        self.decode_seq = dec           # type: ignore[method-assign]
 
     # -- encode ----------------------------------------------------------------------------------
-    def encode_seq(self, values: Sequence[float]) -> bytes:  # replaced per instance in __init__
-        """Encode values given in ``signal_names`` order (fast path)."""
+    def encode_seq_checked(self, values: Sequence[float]) -> tuple[bytes, bool]:  # replaced in __init__
+        """Encode values given in ``signal_names`` order: (bytes, whether any value saturated)."""
         raise NotImplementedError
+
+    def encode_seq(self, values: Sequence[float]) -> bytes:
+        """Encode values given in ``signal_names`` order (out-of-range values saturate)."""
+        return self.encode_seq_checked(values)[0]
 
     def encode(self, values: Mapping[str, Any]) -> bytes:
         """Encode a ``{signal: value}`` mapping; missing signals are 0, enum names are accepted."""
@@ -283,13 +283,18 @@ class MessageCodec:
         return self.encode_seq(seq)
 
     def message_seq(self, values: Sequence[float], timestamp: float = 0.0) -> can.Message:
-        """A ``can.Message`` ready for ``bus.send()`` (values in ``signal_names`` order).
+        """A ``can.Message`` ready for ``bus.send()`` (values in ``signal_names`` order)."""
+        return self.message_seq_checked(values, timestamp)[0]
+
+    def message_seq_checked(self, values: Sequence[float], timestamp: float = 0.0) -> tuple[can.Message, bool]:
+        """(the ``can.Message`` ready for ``bus.send()``, whether any value saturated).
 
         Every node transmit comes through here, so the message is filled slot by slot rather
         than through ``can.Message.__init__`` (keyword parsing, type checks): the result is the
         same message ``can.Message(arbitration_id=..., is_extended_id=..., data=..., timestamp=...)``
         builds (``tests/test_bus_codec.py`` checks that).
         """
+        payload, saturated = self.encode_seq_checked(values)
         msg = _new_message(can.Message)
         msg.timestamp = timestamp
         msg.arbitration_id = self.frame_id
@@ -297,13 +302,13 @@ class MessageCodec:
         msg.is_remote_frame = False
         msg.is_error_frame = False
         msg.channel = None
-        data = msg.data = bytearray(self.encode_seq(values))
+        data = msg.data = bytearray(payload)
         msg.dlc = len(data)
         msg.is_fd = False
         msg.is_rx = True
         msg.bitrate_switch = False
         msg.error_state_indicator = False
-        return msg
+        return msg, saturated
 
     def message(self, values: Mapping[str, Any], timestamp: float = 0.0) -> can.Message:
         """A ``can.Message`` from a ``{signal: value}`` mapping."""

@@ -33,15 +33,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import can
-
-from holocart.firmware.errors import BusError
+import can.interfaces
 
 from holocart.firmware.config import MAX_BITRATE, MIN_BITRATE
+from holocart.firmware.errors import BusError
 
 
 def known_interfaces() -> tuple[str, ...]:
     """Interfaces python-can can open here (built-in ones and entry points such as lockstep)."""
-    import can.interfaces
 
     return tuple(sorted(set(can.interfaces.VALID_INTERFACES) | {"lockstep"}))
 

@@ -17,13 +17,17 @@ import codecs
 import difflib
 import functools
 import math
+import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from holocart.bus.budget import static_budget
+from holocart.bus.dbc import node_ids
 from holocart.firmware.errors import ConfigError
+from holocart.firmware.model.kinematics import Kinematics, WheelGeometry
 
 PosFloat = Annotated[float, Field(gt=0)]
 NonNegFloat = Annotated[float, Field(ge=0)]
@@ -46,11 +50,14 @@ Point = tuple[Length, Length]
 WorldPoint = tuple[WorldLength, WorldLength]
 
 
-class _Model(BaseModel):
+class ConfigModel(BaseModel):
+    """The base of every file model (robots, scenarios, sweeps): unknown keys are errors, values
+    are frozen once loaded, and every number is finite."""
+
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
-class _FieldError(ValueError):
+class FieldError(ValueError):
     """A rule across fields failed; `loc` (relative to the model that raised it) names the field
     to report, so the message carries its line."""
 
@@ -71,7 +78,7 @@ RotorInertia = Bounded(ge=0.0, le=1.0)          # kg·m², at the motor shaft
 WheelInertia = Bounded(ge=0.0, le=100.0)        # kg·m²
 EncoderCpr = Bounded(ge=1, le=1_000_000, kind=int)
 
-class MotorConfig(_Model):
+class MotorConfig(ConfigModel):
     """DC motor, gearbox and encoder of one wheel (shared defaults, per-wheel overrides)."""
 
     torque_constant_nm_per_a: TorqueConstant = 0.0385
@@ -109,7 +116,7 @@ class MotorConfig(_Model):
                 * self.gear_efficiency)
 
 
-class MotorOverride(_Model):
+class MotorOverride(ConfigModel):
     """Per-wheel changes to the shared motor section; unset fields keep the shared value."""
 
     torque_constant_nm_per_a: TorqueConstant | None = None
@@ -126,7 +133,7 @@ class MotorOverride(_Model):
 
 # --- chassis and wheels --------------------------------------------------------------------------
 
-class ChassisConfig(_Model):
+class ChassisConfig(ConfigModel):
     """Rigid chassis: mass, yaw inertia (default ½·M·R², thesis eq. 3.3) and footprint polygon."""
 
     mass_kg: Bounded(ge=0.1, le=10_000.0)
@@ -138,7 +145,7 @@ MAX_ROLLER_ANGLE_DEG = 85.0
 MAX_CONDITION = 1e4   # of the Jacobian: beyond, a twist needs wheel speeds 10^4 x those of another
 
 
-class WheelConfig(_Model):
+class WheelConfig(ConfigModel):
     """One roller-carrying wheel, in the body frame (REP-103)."""
 
     name: Annotated[str, Field(min_length=1)]
@@ -171,7 +178,7 @@ class WheelConfig(_Model):
 
 # --- firmware nodes ------------------------------------------------------------------------------
 
-class ControllerModel(_Model):
+class ControllerModel(ConfigModel):
     """The rigid-body model behind the controller's feed-forward. Each value omitted is the
     robot's own (chassis, motor, plant): set one to give the controller a model that disagrees
     with the plant, as a real robot's model does."""
@@ -182,7 +189,7 @@ class ControllerModel(_Model):
     wheel_inertia_kgm2: Bounded(ge=0.0, le=100.0) | None = None    # at the wheel, rotor reflected included
 
 
-class ControllerConfig(_Model):
+class ControllerConfig(ConfigModel):
     """Motion controller: loop rate, limits, timeouts, what it publishes, its model."""
 
     loop_rate_hz: Rate = 1000.0
@@ -202,7 +209,7 @@ class ControllerConfig(_Model):
     model: ControllerModel = ControllerModel()
 
 
-class StopModes(_Model):
+class StopModes(ConfigModel):
     """How a driver stops its wheel, per fault class.
 
     ramp: brake along `stop_ramp_rad_s2`, then take the torque off (a stop category 1);
@@ -217,7 +224,7 @@ class StopModes(_Model):
     hardware: Literal["coast"] = "coast"           # over-current, encoder loss
 
 
-class DriversConfig(_Model):
+class DriversConfig(ConfigModel):
     """Motor drivers (one per wheel): velocity loop, watchdog, fault thresholds, transmit rates."""
 
     protocol: Literal["holocart"] = "holocart"   # the wire profile the drivers (and the controller) speak
@@ -239,14 +246,14 @@ class DriversConfig(_Model):
 
 # --- bus -----------------------------------------------------------------------------------------
 
-class ProtocolConfig(_Model):
+class ProtocolConfig(ConfigModel):
     """Wire-protocol choices (the frames themselves live in bus/holocart.dbc)."""
 
     setpoints: Literal["packed", "per_wheel"] = "packed"
     command_rate_hz: Rate = 50.0
 
 
-class BusConfig(_Model):
+class BusConfig(ConfigModel):
     """Which python-can bus to open for real-time runs; lockstep runs use the lockstep bus."""
 
     interface: Annotated[str, Field(min_length=1)] = "virtual"
@@ -260,12 +267,12 @@ class BusConfig(_Model):
     def _options(cls, v: dict[str, Any]) -> dict[str, Any]:
         for key, val in v.items():
             if not (isinstance(key, str) and key.isidentifier()):
-                raise _FieldError((key,), "must be a python-can keyword argument name")
+                raise FieldError((key,), "must be a python-can keyword argument name")
             if key in RESERVED_BUS_KWARGS:
-                raise _FieldError((key,), RESERVED_BUS_KWARGS[key])
+                raise FieldError((key,), RESERVED_BUS_KWARGS[key])
             bad = _non_finite(val)
             if bad is not None:
-                raise _FieldError((key,) + bad[0], f"must be a finite number, got {bad[1]}")
+                raise FieldError((key,) + bad[0], f"must be a finite number, got {bad[1]}")
         return v
 
 
@@ -298,12 +305,12 @@ def _non_finite(value: Any, _depth: int = 0) -> tuple[tuple, float] | None:
 
 # --- plant ---------------------------------------------------------------------------------------
 
-class CircleObstacle(_Model):
+class CircleObstacle(ConfigModel):
     center_m: WorldPoint
     radius_m: Bounded(gt=0.0, le=10_000.0)
 
 
-class Obstacle(_Model):
+class Obstacle(ConfigModel):
     """A static obstacle: a convex polygon or a circle (exactly one of the two)."""
 
     polygon_m: list[WorldPoint] | None = Field(default=None, min_length=3, max_length=1000)
@@ -319,14 +326,14 @@ class Obstacle(_Model):
 Friction = Bounded(ge=0.0, le=10.0)
 
 
-class FrictionPatch(_Model):
+class FrictionPatch(ConfigModel):
     """A region of the floor with its own friction (e.g. a low-μ patch for slip scenarios)."""
 
     polygon_m: list[WorldPoint] = Field(min_length=3, max_length=1000)
     friction_mu: Friction
 
 
-class ArenaConfig(_Model):
+class ArenaConfig(ConfigModel):
     """Walls around the origin (a size_m rectangle; omit for open floor), obstacles, patches."""
 
     size_m: tuple[Bounded(ge=0.1, le=20_000.0), Bounded(ge=0.1, le=20_000.0)] | None = (10.0, 10.0)
@@ -337,7 +344,7 @@ class ArenaConfig(_Model):
 MIN_PLANT_STEP_S = 1e-5   # 100 000 steps per simulated second already
 
 
-class PlantConfig(_Model):
+class PlantConfig(ConfigModel):
     """The simulated hardware: floor friction, losses, step size, arena, start pose."""
 
     friction_mu: Friction = 0.8
@@ -354,7 +361,7 @@ class PlantConfig(_Model):
 
 # --- the robot -----------------------------------------------------------------------------------
 
-class RobotConfig(_Model):
+class RobotConfig(ConfigModel):
     """A whole robot: chassis, wheels, shared motor, firmware nodes, bus and plant."""
 
     name: Annotated[str, Field(min_length=1)]
@@ -379,7 +386,7 @@ class RobotConfig(_Model):
         step = self.plant.step_s
         period = 1.0 / self.drivers.loop_rate_hz
         if step > period * (1 + 1e-9):
-            raise _FieldError(("plant", "step_s"),
+            raise FieldError(("plant", "step_s"),
                               f"must be <= the driver period {period * 1e3:g} ms (drivers.loop_rate_hz "
                               f"{self.drivers.loop_rate_hz:g}), got {step:g}")
         # A wheel that slips is braked by its motor's back-EMF, b = eta (Kt G)^2 / R, integrated
@@ -389,11 +396,11 @@ class RobotConfig(_Model):
             j = m.inertia_at_wheel_kgm2
             where = ("wheels", i, "motor") if w.motor.model_dump(exclude_none=True) else ("motor",)
             if j <= 0.0:
-                raise _FieldError(where, f"wheel {w.name} has no inertia (wheel_inertia_kgm2 and "
+                raise FieldError(where, f"wheel {w.name} has no inertia (wheel_inertia_kgm2 and "
                                          "rotor_inertia_kgm2 both 0): a massless wheel cannot be simulated")
             b = m.gear_efficiency * (m.torque_constant_nm_per_a * m.gear_ratio) ** 2 / m.resistance_ohm
             if b * step > 2.0 * j:
-                raise _FieldError(("plant", "step_s"),
+                raise FieldError(("plant", "step_s"),
                                   f"must be <= {2 * j / b:.3g} s for wheel {w.name}'s motor (twice its time "
                                   f"constant J·R/(η·(Kt·G)²); longer steps make the plant diverge), got {step:g}")
         return self
@@ -414,19 +421,17 @@ class RobotConfig(_Model):
 
     def geometry(self):
         """The wheels as firmware.kinematics.WheelGeometry, in config order (slot order)."""
-        from holocart.firmware.model.kinematics import WheelGeometry
 
         return [WheelGeometry(x_m=w.position_m[0], y_m=w.position_m[1], beta_rad=w.beta_rad,
                               delta_rad=w.delta_rad, radius_m=w.radius_m) for w in self.wheels]
 
     def kinematics(self):
         """The firmware's kinematic model of this robot."""
-        from holocart.firmware.model.kinematics import Kinematics
 
         return Kinematics(self.geometry())
 
 
-class _GeometryError(_FieldError):
+class _GeometryError(FieldError):
     """A geometry rule failed; `loc` points at the offending field."""
 
 
@@ -446,7 +451,6 @@ def check_geometry(wheels: list[WheelConfig]) -> None:
             raise _GeometryError(("wheels", i, "node_id"),
                                  f"duplicate CAN node id {w.node_id} (also wheels[{seen_ids[w.node_id]}])")
         seen_ids[w.node_id] = i
-    from holocart.bus.dbc import node_ids
 
     known = node_ids()
     for i, w in enumerate(wheels):
@@ -464,7 +468,6 @@ def check_geometry(wheels: list[WheelConfig]) -> None:
     if span < 1e-9 or all(abs(d[0] * (w.position_m[1] - p0[1]) - d[1] * (w.position_m[0] - p0[0]))
                           < 1e-9 * span for w in wheels):
         raise _GeometryError(("wheels",), "contact points are collinear: the robot cannot be steered in yaw")
-    from holocart.firmware.model.kinematics import Kinematics, WheelGeometry
 
     try:
         kin = Kinematics([WheelGeometry(x_m=w.position_m[0], y_m=w.position_m[1], beta_rad=w.beta_rad,
@@ -655,7 +658,7 @@ def _lines_of(root) -> dict[tuple, int]:
 
 
 @functools.lru_cache(maxsize=8)
-def _line_map(text: str) -> dict[tuple, int]:
+def line_map(text: str) -> dict[tuple, int]:
     """YAML path -> 1-based line, for keys and sequence items (read only: it is cached)."""
     try:
         _check_structure(text, "")
@@ -702,7 +705,6 @@ _MESSAGES = {
 
 def _model_at(model: type[BaseModel], loc: tuple) -> type[BaseModel] | None:
     """The pydantic model class that owns the field at loc[:-1] (for 'did you mean')."""
-    import typing
 
     cur: Any = model
     for part in loc[:-1]:
@@ -771,7 +773,7 @@ def validate(model: type[BaseModel], data: Any, source: str, text: str = "",
         err = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
         loc = _clean_loc(tuple(err["loc"]))
         cause = err.get("ctx", {}).get("error")
-        if isinstance(cause, _FieldError):
+        if isinstance(cause, FieldError):
             loc = loc + tuple(cause.loc)
             msg = str(cause)
         else:
@@ -781,7 +783,7 @@ def validate(model: type[BaseModel], data: Any, source: str, text: str = "",
 
 def where_is(loc: tuple, source: str, text: str = "", overrides: dict[tuple, str] | None = None) -> str:
     """'file:line' of the field at loc (or its nearest enclosing key), or 'file: --set ...'."""
-    lines = _line_map(text) if text else {}
+    lines = line_map(text) if text else {}
     for path, item in (overrides or {}).items():
         # the field was set there, or the --set made the key that is wrong (the file has no such key)
         if loc[:len(path)] == path or (path[:len(loc)] == loc and loc and loc not in lines):
@@ -902,13 +904,9 @@ def load_robot(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
 
 def _check_budget(cfg: RobotConfig, source: str, text: str) -> None:
     """Reject a config whose worst-case bus load exceeds 100 % (bus/budget.py computes it)."""
-    try:
-        from holocart.bus.budget import static_budget
-    except ImportError:  # bus layer not built yet
-        return
     b = static_budget(cfg)
     if b.worst_pct > 100.0:
-        line = _line_map(text).get(("bus",), None) if text else None
+        line = line_map(text).get(("bus",), None) if text else None
         where = f"{source}:{line}" if line else source
         raise ConfigError(f"{where}: bus: worst-case load {b.worst_pct:.1f} % > 100 % at "
                           f"{cfg.bus.bitrate} bit/s: lower loop or feedback rates, or use packed setpoints")

@@ -65,11 +65,11 @@ def _same(a, b):
 
 
 def _check_encode(codec, cdb, values):
-    ours = codec.encode_seq(values)
+    ours, saturated = codec.encode_seq_checked(values)
     ref = cdb.get_message_by_name(codec.name).encode(dict(zip(codec.signal_names, values)),
                                                      strict=True, padding=False)
     assert ours == ref, (codec.name, values, ours.hex(), ref.hex())
-    assert not codec.saturated
+    assert not saturated and codec.encode_seq(values) == ours
 
 
 def _check_decode(codec, cdb, data):
@@ -123,11 +123,12 @@ def test_synthetic_layouts_match_cantools(synth):
     # a DBC range wider than the bits hold saturates at what the bits hold (never wraps)
     short = proto["Short"]
     assert short.signal("wide").maximum == pytest.approx(102.3)
-    assert short.decode_seq(short.encode_seq((150.0, 0)))[0] == pytest.approx(102.3) and short.saturated
+    data, saturated = short.encode_seq_checked((150.0, 0))
+    assert short.decode_seq(data)[0] == pytest.approx(102.3) and saturated
     # no range in the DBC ([0|0]): the raw range is the range
     free = proto["NoRange"]
-    assert free.decode_seq(free.encode_seq((1e9,)))[0] == pytest.approx(0.5 + (2**19 - 1) * 0.001)
-    assert free.saturated
+    data, saturated = free.encode_seq_checked((1e9,))
+    assert free.decode_seq(data)[0] == pytest.approx(0.5 + (2**19 - 1) * 0.001) and saturated
 
 
 def test_types_int_for_unscaled_float_for_scaled():
@@ -159,9 +160,8 @@ def test_out_of_range_saturates_never_wraps(name, data):
     sp = codec.signals[i]
     bad = data.draw(_out_of_range(sp))
     values[i] = bad
-    before = codec.saturations
-    out = codec.encode_seq(values)
-    assert codec.saturated and codec.saturations == before + 1
+    out, saturated = codec.encode_seq_checked(values)
+    assert saturated and codec.encode_seq(values) == out
     assert codec.out_of_range(values) == (sp.name,)
     # what saturation means: cantools' bytes for the clipped value
     clipped = list(values)
@@ -171,20 +171,22 @@ def test_out_of_range_saturates_never_wraps(name, data):
     got = codec.decode_seq(out)[i]
     if not math.isnan(bad):  # the decoded value sits on the bound the value went past: no wrap
         assert math.isclose(got, sp.maximum if bad > 0 else sp.minimum, abs_tol=abs(sp.scale) / 2)
-    # the next in-range encode clears the flag again
-    codec.encode_seq(clipped)
-    assert not codec.saturated
+    # the clipped values are in range: no flag
+    assert codec.encode_seq_checked(clipped) == (out, False)
 
 
 def test_saturation_flag_examples():
     c = PROTO["TwistCommand"]
-    assert c.decode_seq(c.encode_seq((40.0, -40.0, 0.5, 0, 255))) == (32.767, -32.768, 0.5, 0, 255)
-    assert c.saturated
-    c.encode_seq((1.0, 0.0, 0.0, 0, 0))
-    assert not c.saturated
+    data, saturated = c.encode_seq_checked((40.0, -40.0, 0.5, 0, 255))
+    assert c.decode_seq(data) == (32.767, -32.768, 0.5, 0, 255) and saturated
+    assert c.encode_seq_checked((1.0, 0.0, 0.0, 0, 0))[1] is False
     # 256 in an 8-bit counter: saturates at 255, does not wrap to 0
-    assert c.decode_seq(c.encode_seq((0, 0, 0, 0, 256)))[4] == 255 and c.saturated
-    assert c.decode_seq(c.encode_seq((0, 0, 0, 0, -1)))[4] == 0 and c.saturated
+    data, saturated = c.encode_seq_checked((0, 0, 0, 0, 256))
+    assert c.decode_seq(data)[4] == 255 and saturated
+    data, saturated = c.encode_seq_checked((0, 0, 0, 0, -1))
+    assert c.decode_seq(data)[4] == 0 and saturated
+    msg, saturated = c.message_seq_checked((40.0, 0.0, 0.0, 0, 1), 2.5)
+    assert saturated and msg.timestamp == 2.5 and c.decode_seq(msg.data)[0] == 32.767
 
 
 def test_wrapping_signal_is_declared_in_the_dbc_and_wraps():
@@ -198,8 +200,8 @@ def test_wrapping_signal_is_declared_in_the_dbc_and_wraps():
     assert sig.dbc.attributes["HcWrap"].value == 1
     c = PROTO.node("DriverFeedback", 2)
     for pos in (2**24, 2**24 + 17, -1, -(2**24) - 3, 5 * 2**24 + 9):
-        data = c.encode_seq((pos, 0.0, 0.0, 0, 0))
-        assert not c.saturated
+        data, saturated = c.encode_seq_checked((pos, 0.0, 0.0, 0, 0))
+        assert not saturated
         assert c.decode_seq(data)[0] == pos % 2**24
         assert data == DB.encode_message("DriverFeedback_2", {"position": pos % 2**24, "speed": 0,
                                                               "current": 0, "state": 0, "error": 0})

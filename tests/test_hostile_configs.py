@@ -375,7 +375,7 @@ def test_the_line_map_does_not_follow_aliases(tmp_path):
     text = billion_laughs(4)
     data = yaml.safe_load(text)
     assert len(data["a3"]) == 9 and len(data["a3"][0][0]) == 9
-    lines = config._line_map(text)
+    lines = config.line_map(text)
     assert len(lines) < 60
     assert lines[("a3",)] == 5 and ("a3", 8) in lines
     assert ("a3", 0, 0) not in lines and ("a2", 0, 0) not in lines   # nothing walked through an alias

@@ -36,19 +36,24 @@ Tick stages (each timed with perf_counter_ns into `stage_stats()`):
 from __future__ import annotations
 
 import logging
-import math
 import time
 
 import can
 
 from holocart.firmware.config import RobotConfig
 from holocart.firmware.controller.feedback import DriverFeedback
-from holocart.firmware.controller.lifecycle import (TRANSITIONS, ControllerEvent, ControllerFault,
-                                                    ControllerState, DriverCommand)
+from holocart.firmware.controller.lifecycle import (
+    TRANSITIONS,
+    ControllerEvent,
+    ControllerFault,
+    ControllerState,
+    DriverCommand,
+)
 from holocart.firmware.controller.limiter import TwistLimiter
 from holocart.firmware.controller.odometry import Odometry
 from holocart.firmware.controller.supervision import Supervision
 from holocart.firmware.model.dynamics import Dynamics, inertial_accel
+from holocart.firmware.profiles import driver_client, host_wire
 from holocart.firmware.runtime.node import Node
 
 log = logging.getLogger(__name__)
@@ -137,7 +142,6 @@ class MotionController(Node):
     fault_masks = {f.name.lower(): int(f) for f in ControllerFault}
 
     def __init__(self, cfg: RobotConfig, bus: can.BusABC, name: str = "controller", host=None, client=None):
-        from holocart.firmware.profiles import driver_client, host_wire
 
         host_cls = host if host is not None else host_wire(cfg)
         client_cls = client if client is not None else driver_client(cfg)

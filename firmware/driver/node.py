@@ -63,13 +63,17 @@ import can
 
 from holocart.firmware.config import RobotConfig
 from holocart.firmware.driver.estimator import SpeedEstimator
-from holocart.firmware.driver.lifecycle import (HARDWARE, LATCHED, DriverError, DriverEvent, DriverState,
-                                                next_state)
-from holocart.firmware.driver.monitors import (CURRENT_SHORTFALL_FRACTION, DRIVEN_HARD_FRACTION,
-                                               OVERCURRENT_FRACTION, FaultMonitors)
+from holocart.firmware.driver.lifecycle import HARDWARE, LATCHED, DriverError, DriverEvent, DriverState, next_state
+from holocart.firmware.driver.monitors import (
+    CURRENT_SHORTFALL_FRACTION,
+    DRIVEN_HARD_FRACTION,
+    OVERCURRENT_FRACTION,
+    FaultMonitors,
+)
 from holocart.firmware.driver.stop_ramp import STOP_HOLD_MAX_S, STOP_SETTLE_S, StopRamp
 from holocart.firmware.driver.velocity_pi import INTEGRATOR_BLEED_S, VelocityPI
 from holocart.firmware.driver.watchdog import Watchdog
+from holocart.firmware.profiles import driver_wire
 from holocart.firmware.runtime.node import Node
 from holocart.firmware.runtime.port import MotorPort
 
@@ -129,7 +133,6 @@ class MotorDriver(Node):
     def __init__(self, cfg: RobotConfig, slot: int, bus: can.BusABC, port: MotorPort, wire=None):
         if not 0 <= slot < len(cfg.wheels):
             raise ValueError(f"wheel slot {slot} out of range: the robot has {len(cfg.wheels)} wheels")
-        from holocart.firmware.profiles import driver_wire
 
         wheel = cfg.wheels[slot]
         motor = cfg.wheel_motor(slot)

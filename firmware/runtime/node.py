@@ -139,8 +139,8 @@ class Node:
     # --- transmit side ----------------------------------------------------------------------------
     def send(self, codec: MessageCodec, values, now: float) -> bool:
         """Encode `values` (signal order) with `codec` and send; failures are counted, not raised."""
-        msg = codec.message_seq(values, now)
-        if codec.saturated:
+        msg, saturated = codec.message_seq_checked(values, now)
+        if saturated:
             self.tx_saturations += 1
         try:
             self.bus.send(msg)

@@ -22,15 +22,16 @@ import numpy as np
 from holocart.bus.bits import frame_bits
 from holocart.bus.factory import open_bus
 from holocart.bus.faults import FaultInjector
-from holocart.firmware.runtime.clock import RealClock, SimClock
+from holocart.bus.lockstep import LockstepBus, get_channel, reset_channel
 from holocart.firmware.config import ConfigError, RobotConfig
 from holocart.firmware.controller.node import MotionController
 from holocart.firmware.driver.node import MotorDriver
+from holocart.firmware.runtime.clock import RealClock, SimClock
 from holocart.firmware.runtime.realtime import RealtimeOptions, policy
 from holocart.firmware.runtime.scheduler import Scheduler
 from holocart.sim.bench.host import ScenarioHost
-from holocart.sim.plant.plant import Plant
 from holocart.sim.bench.scenario import Scenario, wheel_slot
+from holocart.sim.plant.plant import Plant
 
 log = logging.getLogger(__name__)
 
@@ -165,7 +166,6 @@ class Bench:
         else:
             self.clock = SimClock()
         # the config's channel name (so logs read like the real bus), unless another bench holds it
-        from holocart.bus.lockstep import get_channel
 
         self.channel = cfg.bus.channel
         if not realtime and get_channel(self.channel) is not None:
@@ -285,7 +285,6 @@ class Bench:
     def _restart_clock(self) -> None:
         """Real time starts at 0 when the tasks do; a lockstep channel on the wall clock starts
         over with it (nothing has been sent yet, only its clock read)."""
-        from holocart.bus.lockstep import LockstepBus, reset_channel
 
         restart = getattr(self.clock, "restart", None)
         if restart is not None:   # (a SimClock given for a test starts at 0 anyway)
@@ -337,7 +336,6 @@ class Bench:
         # filtered frame costs nothing).
         # Not on other interfaces: python-can's generic software filter drops a rejected frame
         # inside recv(timeout=0) and returns None, which would end a node's poll early.
-        from holocart.bus.lockstep import LockstepBus
 
         for node, bus in [(self.controller, self.controller.bus), *((d, d.bus) for d in self.drivers),
                           (self.host, self.host.sender.bus)]:

@@ -46,8 +46,8 @@ class TwistSender:
 
     def send_twist(self, vx: float, vy: float, wz: float, frame: str = "body", now: float = 0.0) -> None:
         self.seq = (self.seq + 1) & 0xFF
-        msg = self.twist.message_seq((vx, vy, wz, self.frame_values[frame], self.seq), timestamp=now)
-        if self.twist.saturated:
+        msg, saturated = self.twist.message_seq_checked((vx, vy, wz, self.frame_values[frame], self.seq), now)
+        if saturated:
             self.saturated += 1
         self._send(msg)
 

@@ -15,7 +15,7 @@ from typing import Annotated, Literal, Union
 
 from pydantic import Field, field_validator, model_validator
 
-from holocart.firmware.config import Bounded, ConfigError, _FieldError, _line_map, _Model, read_yaml, validate
+from holocart.firmware.config import Bounded, ConfigError, ConfigModel, FieldError, line_map, read_yaml, validate
 
 PosFloat = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
@@ -28,7 +28,7 @@ Tolerance = Bounded(gt=0.0, le=10_000.0)
 TIME_EPS_S = 1e-9
 
 
-class Phase(_Model):
+class Phase(ConfigModel):
     """One segment of the twist stream: hold `twist` (vx, vy, wz) for `for_s` seconds.
 
     `stream: false` sends nothing during the phase (the twist stream stops, so the controller's
@@ -45,7 +45,7 @@ class Phase(_Model):
 WheelRef = Union[int, str]
 
 
-class Event(_Model):
+class Event(ConfigModel):
     """Something that happens at `at_s`: a fault, a command, or the end of a fault (`for_s`)."""
 
     at_s: Time
@@ -96,7 +96,7 @@ class Event(_Model):
         return self
 
 
-class Expectation(_Model):
+class Expectation(ConfigModel):
     """A check at `at_s` (default: the end of the run). Give exactly one kind of check.
 
     - pose: [x, y, heading_deg] of the ground truth within tolerance_m / tolerance_deg;
@@ -146,7 +146,7 @@ class Expectation(_Model):
         raise AssertionError  # pragma: no cover - guarded by the validator
 
 
-class Scenario(_Model):
+class Scenario(ConfigModel):
     """A whole bench run: phases back to back, events at times, expectations."""
 
     name: Annotated[str, Field(min_length=1)]
@@ -161,13 +161,13 @@ class Scenario(_Model):
         names = [p.name for p in self.phases]
         for i, e in enumerate(self.expect):
             if e.phase is not None and e.phase not in names:
-                raise _FieldError(("expect", i, "phase"),
+                raise FieldError(("expect", i, "phase"),
                                   f"no phase named '{e.phase}' (phases: {', '.join(names)})")
             if e.after is not None and e.after >= len(self.events):
-                raise _FieldError(("expect", i, "after"), f"no event {e.after} (there are {len(self.events)}"
+                raise FieldError(("expect", i, "after"), f"no event {e.after} (there are {len(self.events)}"
                                   + (f": 0..{len(self.events) - 1})" if self.events else ")"))
             if e.wheels == "others" and (e.after is None or self.events[e.after].wheel is None):
-                raise _FieldError(("expect", i, "wheels"), "'others' means every wheel but the one event "
+                raise FieldError(("expect", i, "wheels"), "'others' means every wheel but the one event "
                                      "`after` names: that event needs `wheel:`")
         return self
 
@@ -178,16 +178,16 @@ class Scenario(_Model):
         end = self.duration_s
         for i, e in enumerate(self.events):
             if e.at_s >= end - TIME_EPS_S:
-                raise _FieldError(("events", i, "at_s"), f"{e.at_s:g} s is not before the end of the "
+                raise FieldError(("events", i, "at_s"), f"{e.at_s:g} s is not before the end of the "
                                      f"scenario ({end:g} s, the sum of the phases' for_s): it would never act")
         for i, x in enumerate(self.expect):
             if x.at_s is not None and x.at_s > end + TIME_EPS_S:
-                raise _FieldError(("expect", i, "at_s"), f"{x.at_s:g} s is after the end of the scenario "
+                raise FieldError(("expect", i, "at_s"), f"{x.at_s:g} s is after the end of the scenario "
                                      f"({end:g} s, the sum of the phases' for_s)")
             if x.wheels_stopped_within_ms is not None and x.after is not None and x.after < len(self.events):
                 deadline = self.events[x.after].at_s + x.wheels_stopped_within_ms / 1000.0
                 if deadline > end + TIME_EPS_S:
-                    raise _FieldError(("expect", i, "wheels_stopped_within_ms"),
+                    raise FieldError(("expect", i, "wheels_stopped_within_ms"),
                                          f"the deadline {deadline:g} s (event {x.after} at "
                                          f"{self.events[x.after].at_s:g} s + {x.wheels_stopped_within_ms:g} ms) "
                                          f"is after the end of the scenario ({end:g} s)")
@@ -290,7 +290,7 @@ def resolved_roles(sc: Scenario, robot) -> list[str]:
 
 def check_wheels(sc: Scenario, robot, source: str, text: str = "") -> None:
     """Every event's `wheel:` must name a wheel of the robot (by slot, name or role)."""
-    lines = _line_map(text) if text else {}
+    lines = line_map(text) if text else {}
     for i, ev in enumerate(sc.events):
         if ev.wheel is not None and wheel_slot(ev.wheel, robot) is None:
             line = lines.get(("events", i, "wheel")) or lines.get(("events", i))
@@ -311,7 +311,7 @@ def twist_warnings(sc: Scenario, robot, source: str = "", text: str = "") -> lis
     rng = {n: (codec.signal(n).minimum, codec.signal(n).maximum) for n in ("vx", "vy", "wz")}
     cc = robot.controller
     kin = robot.kinematics()
-    lines = _line_map(text) if text else {}
+    lines = line_map(text) if text else {}
     out = []
     for i, ph in enumerate(sc.phases):
         if not ph.stream:

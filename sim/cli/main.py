@@ -10,8 +10,7 @@ import sys
 
 import can
 
-from holocart.bus.factory import BusError
-from holocart.firmware.config import ConfigError
+from holocart.firmware.errors import HolocartError
 
 # subcommand -> ("module" or "module:object", help). The target has add_arguments(parser) and
 # run(args) -> exit code.
@@ -89,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # `holocart dbc | head`: the reader has all it wanted (before OSError)
         _silence_stdout()
         return 0
-    except (ConfigError, BusError) as exc:
+    except HolocartError as exc:   # bad input of any kind: one line, exit 2
         print(f"holocart: {exc}", file=sys.stderr)
         return 2
     except (can.CanError, OSError) as exc:  # an interface that cannot be opened or used

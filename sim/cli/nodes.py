@@ -22,11 +22,11 @@ import math
 import signal
 import sys
 
-from holocart.firmware.config import ConfigError, load_robot
+from holocart.firmware.config import load_robot
+from holocart.firmware.errors import UsageError
 from holocart.firmware.runtime.realtime import policy
-from holocart.sim.cli import rt_args
 from holocart.sim.bench.progress import LoopWatch
-
+from holocart.sim.cli import rt_args
 
 BUS_HELP = ("bus spec, e.g. socketcan:vcan0 (default: python-can's configuration, CAN_INTERFACE / "
             "~/.canrc, if it names an interface, else the config's bus section)")
@@ -70,7 +70,7 @@ def _choose(bus_cfg, args, name: str):
 
     choice = resolve_bus(bus_cfg, args.bus, python_can=True)
     if choice.interface == "lockstep":
-        raise ConfigError(f"{choice.source}: the lockstep bus runs on a simulated clock inside one process; "
+        raise UsageError(f"{choice.source}: the lockstep bus runs on a simulated clock inside one process; "
                           f"`holocart {name}` needs a bus other programs share (e.g. --bus socketcan:vcan0), "
                           "or use `holocart run`")
     return choice
@@ -270,7 +270,7 @@ def _host_choice(args, name: str):
         from holocart.bus.factory import python_can_config
 
         if not python_can_config():
-            raise ConfigError("no bus: give --bus SPEC (e.g. socketcan:vcan0) or --config CONFIG, or name one "
+            raise UsageError("no bus: give --bus SPEC (e.g. socketcan:vcan0) or --config CONFIG, or name one "
                               "in python-can's configuration (CAN_INTERFACE and CAN_CHANNEL, or ~/.canrc)")
     return _choose(cfg_bus, args, name), rate
 
@@ -317,14 +317,14 @@ class twist:
 
         for name in ("vx", "vy", "wz"):
             if not math.isfinite(getattr(args, name)):
-                raise ConfigError(f"{name}: must be a finite number, got {getattr(args, name)}")
+                raise UsageError(f"{name}: must be a finite number, got {getattr(args, name)}")
         rt_args.check_seconds(args.for_s, "--for")
         choice, rate = _host_choice(args, "twist")
         bitrate = choice.bitrate or 1_000_000
         top = max_twist_rate(bitrate)
         if args.rate is not None:
             if not (args.rate > 0 and args.rate <= top):
-                raise ConfigError(f"--rate: must be > 0 and at most {top:.0f} frames/s (what "
+                raise UsageError(f"--rate: must be > 0 and at most {top:.0f} frames/s (what "
                                   f"{bitrate} bit/s carries), got {args.rate:g}")
             rate = args.rate
         bus = _open_host(choice, args, "twist")

@@ -28,6 +28,8 @@ import statistics
 import time
 from pathlib import Path
 
+from holocart.firmware.config import load_robot
+from holocart.firmware.errors import UsageError
 from holocart.sim.cli import rt_args
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "mecanum4.yaml"
@@ -152,15 +154,14 @@ def _rt_options(args):
 
 def measure(args) -> dict:
     from holocart.sim.perf.bus_bench import bus_bench, codec_bench
-    from holocart.firmware.config import ConfigError, load_robot
     from holocart.sim.perf.plant_bench import bench_plant_step
 
     cfg = load_robot(args.config)
     rt, spin = _rt_options(args), rt_args.spin_s(args)  # bad options fail before measuring
     if args.rt_rounds < 1:
-        raise ConfigError(f"--rt-rounds: must be >= 1, got {args.rt_rounds}")
+        raise UsageError(f"--rt-rounds: must be >= 1, got {args.rt_rounds}")
     if args.repeat < 1:
-        raise ConfigError(f"--repeat: must be >= 1, got {args.repeat}")
+        raise UsageError(f"--repeat: must be >= 1, got {args.repeat}")
     rt_args.check_seconds(args.sim_seconds, "--sim-seconds", most=3600.0)
     rt_args.check_seconds(args.rt_seconds, "--rt-seconds", zero=True, most=3600.0)
     res = {"machine": machine(), "config": cfg.name}
@@ -223,7 +224,7 @@ def format_results(r: dict) -> str:
                       f"{a['late_us_p999']:.1f} µs",
                       f"{'  CPU share of one core':<46} {a['cpu_share_pct']:>12.1f} %"]
         per = r["realtime_rounds"]
-        lines.append(f"missed % per round (robot / controller alone / floor): "
+        lines.append("missed % per round (robot / controller alone / floor): "
                      + "; ".join(f"{x['realtime']:.3f} / {x['realtime_controller_alone']:.3f} / "
                                  f"{x['realtime_machine_floor']:.3f}" for x in per))
         pol = rt.get("policy") or {}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from holocart.firmware.config import ConfigError
+from holocart.firmware.errors import UsageError
 from holocart.firmware.runtime.realtime import RealtimeOptions, parse_cpus
 
 
@@ -42,17 +42,17 @@ def check_seconds(value: float | None, flag: str, *, zero: bool = False, most: f
         return
     low_ok = value >= 0 if zero else value > 0
     if not (low_ok and value <= most):
-        raise ConfigError(f"{flag}: must be {'>=' if zero else '>'} 0 and at most {most:g} s, got {value:g}")
+        raise UsageError(f"{flag}: must be {'>=' if zero else '>'} 0 and at most {most:g} s, got {value:g}")
 
 
 def options(args, *, collect: bool = True) -> RealtimeOptions:
     """RealtimeOptions from the parsed arguments; a bad value is a one-line ConfigError."""
     if not 0 <= args.rt_priority <= 99:
-        raise ConfigError(f"--rt-priority: must be 0 (off) or 1..99, got {args.rt_priority}")
+        raise UsageError(f"--rt-priority: must be 0 (off) or 1..99, got {args.rt_priority}")
     try:
         cpus = parse_cpus(args.cpu) if args.cpu else ()
     except ValueError as e:
-        raise ConfigError(f"--cpu: {e}") from None
+        raise UsageError(f"--cpu: {e}") from None
     return RealtimeOptions(priority=args.rt_priority, cpus=cpus, lock_memory=args.lock_memory,
                            collect=collect, poll=spin_s(args) == math.inf)
 
@@ -63,7 +63,7 @@ def max_gap_s(args, default: float | None) -> float | None:
     if ms is None:
         return default
     if not (ms >= 0 and math.isfinite(ms) and ms <= MAX_SECONDS * 1e3):
-        raise ConfigError(f"--max-gap-ms: must be >= 0 (0 = off) and finite, got {ms:g}")
+        raise UsageError(f"--max-gap-ms: must be >= 0 (0 = off) and finite, got {ms:g}")
     return ms * 1e-3 if ms > 0 else None
 
 
@@ -72,5 +72,5 @@ def spin_s(args) -> float | None:
     if args.spin_us is None:
         return math.inf if args.poll else None
     if not (args.spin_us >= 0 and math.isfinite(args.spin_us)):
-        raise ConfigError(f"--spin-us: must be >= 0, got {args.spin_us}")
+        raise UsageError(f"--spin-us: must be >= 0, got {args.spin_us}")
     return args.spin_us * 1e-6

@@ -23,12 +23,13 @@ from pathlib import Path
 
 import can
 
+from holocart.firmware.config import load_robot
+from holocart.firmware.errors import UsageError
 from holocart.firmware.runtime.clock import DEFAULT_SPIN_S, RealClock
-from holocart.firmware.config import ConfigError, load_robot
 from holocart.sim.bench import metrics
-from holocart.sim.cli import rt_args
 from holocart.sim.bench.progress import RunProgress
 from holocart.sim.bench.scenario import demo, load_scenario, resolved_roles
+from holocart.sim.cli import rt_args
 
 
 def add_arguments(p) -> None:
@@ -71,7 +72,7 @@ def check_log_name(name: str) -> str:
     if not bad and name in OUTPUTS:
         bad = f"a name other than the run's {', '.join(OUTPUTS)}"
     if bad:
-        raise ConfigError(f"--log-name: must be {bad}, got {name!r}")
+        raise UsageError(f"--log-name: must be {bad}, got {name!r}")
     return name
 
 
@@ -88,13 +89,13 @@ def parse_log_epoch(text: str | None, realtime: bool) -> float | None:
         try:
             d = _dt.datetime.fromisoformat(t)
         except ValueError:
-            raise ConfigError(f"--log-epoch: expected Unix seconds, an ISO 8601 time such as "
+            raise UsageError(f"--log-epoch: expected Unix seconds, an ISO 8601 time such as "
                               f"2024-05-01T12:00:00Z, or 'now', got {text!r}") from None
         if d.tzinfo is None:
             d = d.replace(tzinfo=_dt.timezone.utc)
         value = d.timestamp()
     if not (1.0 <= value < _LATEST_EPOCH):
-        raise ConfigError(f"--log-epoch: must be after 1970-01-01T00:00:01Z and before 2100, got {text!r}")
+        raise UsageError(f"--log-epoch: must be after 1970-01-01T00:00:01Z and before 2100, got {text!r}")
     return value
 
 
@@ -103,21 +104,21 @@ def prepare_out(out: Path, names) -> None:
     try:
         out.mkdir(parents=True, exist_ok=True)
     except FileExistsError:
-        raise ConfigError(f"--out {out}: exists and is not a folder") from None
+        raise UsageError(f"--out {out}: exists and is not a folder") from None
     except OSError as exc:
-        raise ConfigError(f"--out {out}: cannot create: {exc.strerror or exc}") from None
+        raise UsageError(f"--out {out}: cannot create: {exc.strerror or exc}") from None
     if not out.is_dir():
-        raise ConfigError(f"--out {out}: exists and is not a folder")
+        raise UsageError(f"--out {out}: exists and is not a folder")
     if not os.access(out, os.W_OK | os.X_OK):
-        raise ConfigError(f"--out {out}: not writable")
+        raise UsageError(f"--out {out}: not writable")
     for name in names:
         f = out / name
         if f.is_symlink():
-            raise ConfigError(f"--out: {f} is a symbolic link: holocart writes plain files inside --out only")
+            raise UsageError(f"--out: {f} is a symbolic link: holocart writes plain files inside --out only")
         if f.exists() and not f.is_file():
-            raise ConfigError(f"--out: {f} exists and is not a file")
+            raise UsageError(f"--out: {f} exists and is not a file")
         if f.exists() and not os.access(f, os.W_OK):
-            raise ConfigError(f"--out: {f} is not writable")
+            raise UsageError(f"--out: {f} is not writable")
 
 
 def log_messages(frames, channel: str, epoch: float | None, wall_start: float | None):
@@ -280,9 +281,8 @@ def _beyond_duration(scenario, end_s: float) -> str | None:
 
 
 def run(args) -> int:
-    from holocart.sim.bench.bench import Bench
-
     from holocart.bus.factory import resolve_bus
+    from holocart.sim.bench.bench import Bench
 
     cfg = load_robot(args.config, args.set)
     warnings: list[str] = []
@@ -290,7 +290,7 @@ def run(args) -> int:
     # every argument is checked before anything is opened or run
     rt_args.check_seconds(args.duration, "--duration")
     if args.bus is not None and not args.realtime:
-        raise ConfigError(f"--bus {args.bus}: only with --realtime (a lockstep run uses its own simulated bus)")
+        raise UsageError(f"--bus {args.bus}: only with --realtime (a lockstep run uses its own simulated bus)")
     channel = cfg.bus.channel
     if args.realtime:
         channel = resolve_bus(cfg.bus, args.bus).channel or channel
