@@ -179,7 +179,7 @@ def _header(arbitration_id: int, is_extended_id: bool, is_remote_frame: bool, dl
     return h
 
 
-def frame_bits(arbitration_id: int, data: bytes = b"", is_extended_id: bool = False,
+def frame_bits(arbitration_id: int, data: bytes | bytearray = b"", is_extended_id: bool = False,
                is_remote_frame: bool = False, dlc: int | None = None) -> int:
     """Exact number of bit times the frame occupies the bus, intermission included.
 
@@ -251,7 +251,7 @@ def _data_bits(h, data: bytes, _c16=_CRC16, _s16=_STUFF16, _s8=_STUFF8, _s7=_STU
     return fixed + 8 * nd + stuff + (e >> 4)
 
 
-def frame_bits_uncached(arbitration_id: int, data: bytes = b"", is_extended_id: bool = False,
+def frame_bits_uncached(arbitration_id: int, data: bytes | bytearray = b"", is_extended_id: bool = False,
                         is_remote_frame: bool = False, dlc: int | None = None) -> int:
     """:func:`frame_bits` computed afresh (for benchmarks and tests)."""
     if dlc is None:
@@ -291,7 +291,7 @@ def stuffed_bounds(dlc: int, extended: bool = False, remote: bool = False) -> tu
 
 # --- the bit stream itself (for tests, docs and debugging; slow) ----------------------------------
 
-def frame_bitstring(arbitration_id: int, data: bytes = b"", is_extended_id: bool = False,
+def frame_bitstring(arbitration_id: int, data: bytes | bytearray = b"", is_extended_id: bool = False,
                     is_remote_frame: bool = False, dlc: int | None = None, mark_stuff: bool = False) -> str:
     """The frame as transmitted, '0' dominant / '1' recessive, stuff bits included.
 

@@ -161,7 +161,9 @@ def _compile(msg: Any, specs: Sequence[SignalSpec]) -> tuple[Any, Any, str]:
     names = [f"v{i}" for i in range(len(specs))]
     ns: dict[str, Any] = {"_clip": _clip, "_lin_int": _lin_int}
     unpack = f"    {', '.join(names)}{',' if len(names) == 1 else ''} = values" if specs else ""
-    checks, le_terms, be_terms = [], [], []
+    checks: list[str] = []
+    le_terms: list[tuple[str, str]] = []
+    be_terms: list[tuple[str, str]] = []
     slow = ["def _encode_sat(values, _round=round):", unpack, "    s = False"]
     for i, sp in enumerate(specs):
         v = names[i]
@@ -316,11 +318,11 @@ class MessageCodec:
                            data=self.encode(values), timestamp=timestamp)
 
     # -- decode ----------------------------------------------------------------------------------
-    def decode_seq(self, data: bytes) -> tuple:  # replaced per instance in __init__
+    def decode_seq(self, data: bytes | bytearray) -> tuple:  # replaced per instance in __init__
         """Decode ``length`` bytes into values in ``signal_names`` order (fast path, no checks)."""
         raise NotImplementedError
 
-    def decode(self, data: bytes) -> dict[str, Any]:
+    def decode(self, data: bytes | bytearray) -> dict[str, Any]:
         """Decode into a ``{signal: value}`` dict (enums as raw ints)."""
         return dict(zip(self.signal_names, self.decode_seq(data)))
 
@@ -381,7 +383,7 @@ class Protocol:
                 c.attributes.setdefault(k, v)
         self._by_name = {c.name: c for c in self.codecs}
         self._by_id = {c.frame_id: c for c in self.codecs if not c.is_extended_id}
-        self.by_id = self._by_id.get  # by_id(frame_id) -> MessageCodec | None
+        self.by_id = self._by_id.get  # type: ignore[method-assign,assignment]  # (a bound dict.get: fast)
 
     def by_id(self, frame_id: int) -> MessageCodec | None:  # replaced per instance
         return self._by_id.get(frame_id)

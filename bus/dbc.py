@@ -16,7 +16,10 @@ _NODE_SUFFIX = re.compile(r"^(?P<kind>[A-Za-z]+)_(?P<n>\d+)$")
 @functools.lru_cache(maxsize=None)
 def database(path: str | None = None) -> cantools.database.can.Database:
     """The cantools database of `path` (default: the shipped holocart.dbc), strictly checked."""
-    return cantools.database.load_file(str(path or DBC_PATH), strict=True)
+    db = cantools.database.load_file(str(path or DBC_PATH), strict=True)
+    if not isinstance(db, cantools.database.can.Database):
+        raise ValueError(f"{path or DBC_PATH}: not a CAN database")
+    return db
 
 
 def node_ids(kind: str = "DriverFeedback", path: str | None = None) -> tuple[int, ...]:

@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from can import BusABC, BusState, CanOperationError, Message
+from can.typechecking import AutoDetectedConfig
 
 from holocart.bus.bits import frame_bits
 
@@ -192,7 +193,7 @@ class LockstepChannel:
     def _route(self, sender: "LockstepBus", key: int, aid: int, ext: bool) -> tuple:
         """The receivers of a frame (aid, ext) sent by `sender`, as queue appends; cached on the
         sender. Monitoring buses are not in it (they get every frame through their monitor)."""
-        out = []
+        out: list[Callable[[Message], object]] = []
         for b in self.buses:
             if b._monitor is not None:
                 continue
@@ -201,7 +202,8 @@ class LockstepChannel:
                     out.append(b._append_own)
             elif b._accepts(aid, ext):
                 out.append(b._rx.append)
-        route = sender._routes[key] = tuple(out)
+        route: tuple[Callable[[Message], object], ...] = tuple(out)
+        sender._routes[key] = route
         return route
 
     # -- the wire ------------------------------------------------------------------------------
@@ -245,6 +247,7 @@ class LockstepChannel:
                 self.stats.max_queue = waiting
 
     def _finish(self) -> None:
+        assert self._current is not None
         _, submit, sender, bits, aid, ext, rtr, dlc, data = self._current
         end = self._cur_end
         self._current = None
@@ -390,10 +393,9 @@ class LockstepBus(BusABC):
             ch.advance(now)
         else:
             ch.now = now
-        data = msg.data
-        if len(data) > 8 or msg.is_fd or msg.is_error_frame or self._is_shutdown or not 0 <= msg.dlc <= 15:
+        if len(msg.data) > 8 or msg.is_fd or msg.is_error_frame or self._is_shutdown or not 0 <= msg.dlc <= 15:
             self._refuse(msg)
-        data = bytes(data)  # the frame as it is now: the sender may reuse its Message
+        data = bytes(msg.data)  # the frame as it is now: the sender may reuse its Message
         if self._tx_pending >= self.tx_queue_len:
             ch.stats.dropped_tx += 1
             raise CanOperationError(f"lockstep {ch.name}: transmit queue full "
@@ -522,12 +524,16 @@ class LockstepBus(BusABC):
     def state(self) -> BusState:
         return BusState.ACTIVE
 
+    @state.setter
+    def state(self, new_state: BusState) -> None:
+        raise NotImplementedError("a lockstep bus is always ACTIVE")
+
     def _send_periodic_internal(self, msgs, period, duration=None, autostart=True, modifier_callback=None):
         raise NotImplementedError("the lockstep bus runs in simulated time: schedule periodic frames "
                                   "with the simulation's scheduler, not send_periodic's wall-clock thread")
 
     @staticmethod
-    def _detect_available_configs() -> list[dict]:
+    def _detect_available_configs() -> list[AutoDetectedConfig]:
         return [{"interface": "lockstep", "channel": name} for name in _channels] or \
             [{"interface": "lockstep", "channel": "sim"}]
 

@@ -23,7 +23,7 @@ class BusProxy(BusABC):
         self._own = own
         self._forward_filters = False  # BusABC.__init__ calls set_filters(None): keep inner's
         self.channel_info = f"{type(self).__name__}({getattr(inner, 'channel_info', inner)})"
-        super().__init__(channel=getattr(inner, "channel_info", None), can_filters=None)
+        super().__init__(channel=str(getattr(inner, "channel_info", "")), can_filters=None)
         self._forward_filters = True
 
     @property

@@ -41,11 +41,11 @@ def Bounded(*, gt: float | None = None, ge: float | None = None, le: float | Non
 
 # Bounds shared by several fields (SI). Generous for any cart a person builds, tight enough that
 # no derived quantity (periods, squares, 1/x) overflows or divides by ~0.
-Length = Bounded(ge=-100.0, le=100.0)            # a coordinate in the body frame, m
-WorldLength = Bounded(ge=-10_000.0, le=10_000.0)  # a coordinate in the world (arena), m
-Angle = Bounded(ge=-360.0, le=360.0)             # deg
-Rate = Bounded(ge=0.1, le=10_000.0)              # a loop or transmit rate, Hz
-Timeout = Bounded(ge=1e-3, le=3600.0)            # s
+Length = Annotated[float, Field(ge=-100.0, le=100.0)]            # a coordinate in the body frame, m
+WorldLength = Annotated[float, Field(ge=-10_000.0, le=10_000.0)]  # a coordinate in the world (arena), m
+Angle = Annotated[float, Field(ge=-360.0, le=360.0)]             # deg
+Rate = Annotated[float, Field(ge=0.1, le=10_000.0)]              # a loop or transmit rate, Hz
+Timeout = Annotated[float, Field(ge=1e-3, le=3600.0)]            # s
 Point = tuple[Length, Length]
 WorldPoint = tuple[WorldLength, WorldLength]
 
@@ -68,15 +68,15 @@ class FieldError(ValueError):
 
 # --- motor and gearbox ---------------------------------------------------------------------------
 
-TorqueConstant = Bounded(ge=1e-4, le=10.0)     # N·m/A
-Resistance = Bounded(ge=1e-4, le=1000.0)        # ohm
-Voltage = Bounded(ge=0.1, le=1000.0)            # V
-Current = Bounded(ge=1e-3, le=1000.0)           # A
-GearRatio = Bounded(ge=0.1, le=1000.0)
-Efficiency = Bounded(ge=0.01, le=1.0)
-RotorInertia = Bounded(ge=0.0, le=1.0)          # kg·m², at the motor shaft
-WheelInertia = Bounded(ge=0.0, le=100.0)        # kg·m²
-EncoderCpr = Bounded(ge=1, le=1_000_000, kind=int)
+TorqueConstant = Annotated[float, Field(ge=1e-4, le=10.0)]     # N·m/A
+Resistance = Annotated[float, Field(ge=1e-4, le=1000.0)]        # ohm
+Voltage = Annotated[float, Field(ge=0.1, le=1000.0)]            # V
+Current = Annotated[float, Field(ge=1e-3, le=1000.0)]           # A
+GearRatio = Annotated[float, Field(ge=0.1, le=1000.0)]
+Efficiency = Annotated[float, Field(ge=0.01, le=1.0)]
+RotorInertia = Annotated[float, Field(ge=0.0, le=1.0)]          # kg·m², at the motor shaft
+WheelInertia = Annotated[float, Field(ge=0.0, le=100.0)]        # kg·m²
+EncoderCpr = Annotated[int, Field(ge=1, le=1_000_000)]
 
 class MotorConfig(ConfigModel):
     """DC motor, gearbox and encoder of one wheel (shared defaults, per-wheel overrides)."""
@@ -136,8 +136,8 @@ class MotorOverride(ConfigModel):
 class ChassisConfig(ConfigModel):
     """Rigid chassis: mass, yaw inertia (default ½·M·R², thesis eq. 3.3) and footprint polygon."""
 
-    mass_kg: Bounded(ge=0.1, le=10_000.0)
-    yaw_inertia_kgm2: Bounded(ge=1e-4, le=100_000.0) | None = None
+    mass_kg: Annotated[float, Field(ge=0.1, le=10_000.0)]
+    yaw_inertia_kgm2: Annotated[float, Field(ge=1e-4, le=100_000.0)] | None = None
     footprint_m: list[Point] | None = Field(default=None, min_length=3, max_length=1000)
 
 
@@ -149,9 +149,9 @@ class WheelConfig(ConfigModel):
     """One roller-carrying wheel, in the body frame (REP-103)."""
 
     name: Annotated[str, Field(min_length=1)]
-    position_m: tuple[Bounded(ge=-10.0, le=10.0), Bounded(ge=-10.0, le=10.0)]
+    position_m: tuple[Annotated[float, Field(ge=-10.0, le=10.0)], Annotated[float, Field(ge=-10.0, le=10.0)]]
     rolling_direction_deg: Angle = 0.0
-    radius_m: Bounded(ge=0.005, le=2.0)
+    radius_m: Annotated[float, Field(ge=0.005, le=2.0)]
     roller_angle_deg: float = 0.0
     inverted: bool = False
     node_id: Annotated[int, Field(ge=1, le=127)]
@@ -183,23 +183,23 @@ class ControllerModel(ConfigModel):
     robot's own (chassis, motor, plant): set one to give the controller a model that disagrees
     with the plant, as a real robot's model does."""
 
-    mass_kg: Bounded(ge=0.1, le=10_000.0) | None = None
-    yaw_inertia_kgm2: Bounded(gt=0.0, le=1e5) | None = None
-    rolling_resistance_m: Bounded(ge=0.0, le=1.0) | None = None   # η
-    wheel_inertia_kgm2: Bounded(ge=0.0, le=100.0) | None = None    # at the wheel, rotor reflected included
+    mass_kg: Annotated[float, Field(ge=0.1, le=10_000.0)] | None = None
+    yaw_inertia_kgm2: Annotated[float, Field(gt=0.0, le=1e5)] | None = None
+    rolling_resistance_m: Annotated[float, Field(ge=0.0, le=1.0)] | None = None   # η
+    wheel_inertia_kgm2: Annotated[float, Field(ge=0.0, le=100.0)] | None = None    # at the wheel, rotor reflected included
 
 
 class ControllerConfig(ConfigModel):
     """Motion controller: loop rate, limits, timeouts, what it publishes, its model."""
 
     loop_rate_hz: Rate = 1000.0
-    max_wheel_speed_rad_s: Bounded(gt=0.0, le=1000.0) = 25.0
-    max_linear_speed_m_s: Bounded(gt=0.0, le=100.0) = 1.5
-    max_angular_speed_rad_s: Bounded(gt=0.0, le=100.0) = 4.0
-    max_linear_accel_m_s2: Bounded(ge=1e-3, le=1000.0) = 2.0
-    max_angular_accel_rad_s2: Bounded(ge=1e-3, le=10_000.0) = 8.0
-    stop_linear_decel_m_s2: Bounded(ge=1e-3, le=1000.0) = 3.0
-    stop_angular_decel_rad_s2: Bounded(ge=1e-3, le=10_000.0) = 12.0
+    max_wheel_speed_rad_s: Annotated[float, Field(gt=0.0, le=1000.0)] = 25.0
+    max_linear_speed_m_s: Annotated[float, Field(gt=0.0, le=100.0)] = 1.5
+    max_angular_speed_rad_s: Annotated[float, Field(gt=0.0, le=100.0)] = 4.0
+    max_linear_accel_m_s2: Annotated[float, Field(ge=1e-3, le=1000.0)] = 2.0
+    max_angular_accel_rad_s2: Annotated[float, Field(ge=1e-3, le=10_000.0)] = 8.0
+    stop_linear_decel_m_s2: Annotated[float, Field(ge=1e-3, le=1000.0)] = 3.0
+    stop_angular_decel_rad_s2: Annotated[float, Field(ge=1e-3, le=10_000.0)] = 12.0
     command_timeout_s: Timeout = 0.25
     feedback_timeout_s: Timeout = 0.05
     feedforward: bool = True
@@ -229,14 +229,14 @@ class DriversConfig(ConfigModel):
 
     protocol: Literal["holocart"] = "holocart"   # the wire profile the drivers (and the controller) speak
     loop_rate_hz: Rate = 1000.0
-    velocity_kp_nm_s_per_rad: Bounded(ge=0.0, le=1000.0) = 0.5
-    velocity_ki_nm_per_rad: Bounded(ge=0.0, le=100_000.0) = 5.0
-    speed_filter_hz: Bounded(ge=0.1, le=100_000.0) = 150.0
-    speed_window_s: Bounded(ge=1e-4, le=1.0) = 0.006
+    velocity_kp_nm_s_per_rad: Annotated[float, Field(ge=0.0, le=1000.0)] = 0.5
+    velocity_ki_nm_per_rad: Annotated[float, Field(ge=0.0, le=100_000.0)] = 5.0
+    speed_filter_hz: Annotated[float, Field(ge=0.1, le=100_000.0)] = 150.0
+    speed_window_s: Annotated[float, Field(ge=1e-4, le=1.0)] = 0.006
     watchdog_timeout_s: Timeout = 0.1
-    stop_ramp_rad_s2: Bounded(ge=0.1, le=1e6) = 200.0
+    stop_ramp_rad_s2: Annotated[float, Field(ge=0.1, le=1e6)] = 200.0
     stop_mode: StopModes = StopModes()
-    max_speed_rad_s: Bounded(gt=0.0, le=10_000.0) | None = None   # None: the controller's max_wheel_speed_rad_s
+    max_speed_rad_s: Annotated[float, Field(gt=0.0, le=10_000.0)] | None = None   # None: the controller's max_wheel_speed_rad_s
     overcurrent_time_s: Timeout = 1.0
     encoder_loss_time_s: Timeout = 0.2
     feedback_rate_hz: Rate = 500.0
@@ -258,7 +258,7 @@ class BusConfig(ConfigModel):
 
     interface: Annotated[str, Field(min_length=1)] = "virtual"
     channel: str = "holocart"
-    bitrate: Bounded(ge=MIN_BITRATE, le=MAX_BITRATE, kind=int) = 1_000_000
+    bitrate: Annotated[int, Field(ge=MIN_BITRATE, le=MAX_BITRATE)] = 1_000_000
     options: dict[str, Any] = Field(default_factory=dict)
     protocol: ProtocolConfig = ProtocolConfig()
 
@@ -307,7 +307,7 @@ def _non_finite(value: Any, _depth: int = 0) -> tuple[tuple, float] | None:
 
 class CircleObstacle(ConfigModel):
     center_m: WorldPoint
-    radius_m: Bounded(gt=0.0, le=10_000.0)
+    radius_m: Annotated[float, Field(gt=0.0, le=10_000.0)]
 
 
 class Obstacle(ConfigModel):
@@ -323,7 +323,7 @@ class Obstacle(ConfigModel):
         return self
 
 
-Friction = Bounded(ge=0.0, le=10.0)
+Friction = Annotated[float, Field(ge=0.0, le=10.0)]
 
 
 class FrictionPatch(ConfigModel):
@@ -336,7 +336,7 @@ class FrictionPatch(ConfigModel):
 class ArenaConfig(ConfigModel):
     """Walls around the origin (a size_m rectangle; omit for open floor), obstacles, patches."""
 
-    size_m: tuple[Bounded(ge=0.1, le=20_000.0), Bounded(ge=0.1, le=20_000.0)] | None = (10.0, 10.0)
+    size_m: tuple[Annotated[float, Field(ge=0.1, le=20_000.0)], Annotated[float, Field(ge=0.1, le=20_000.0)]] | None = (10.0, 10.0)
     obstacles: list[Obstacle] = Field(default_factory=list, max_length=1000)
     patches: list[FrictionPatch] = Field(default_factory=list, max_length=1000)
 
@@ -348,12 +348,12 @@ class PlantConfig(ConfigModel):
     """The simulated hardware: floor friction, losses, step size, arena, start pose."""
 
     friction_mu: Friction = 0.8
-    rolling_resistance_m: Bounded(ge=0.0, le=0.1) = 0.0005
-    bearing_friction_nm: Bounded(ge=0.0, le=100.0) = 0.002
-    step_s: Bounded(ge=MIN_PLANT_STEP_S, le=0.01) = 0.0005
-    friction_iterations: Bounded(ge=1, le=100, kind=int) = 4
+    rolling_resistance_m: Annotated[float, Field(ge=0.0, le=0.1)] = 0.0005
+    bearing_friction_nm: Annotated[float, Field(ge=0.0, le=100.0)] = 0.002
+    step_s: Annotated[float, Field(ge=MIN_PLANT_STEP_S, le=0.01)] = 0.0005
+    friction_iterations: Annotated[int, Field(ge=1, le=100)] = 4
     load_transfer: bool = False
-    encoder_noise_counts: Bounded(ge=0.0, le=1000.0) = 0.0
+    encoder_noise_counts: Annotated[float, Field(ge=0.0, le=1000.0)] = 0.0
     initial_pose: tuple[WorldLength, WorldLength, Angle] = Field(
         default=(0.0, 0.0, 0.0), description="start pose in the world: [x_m, y_m, heading_deg]")
     arena: ArenaConfig = ArenaConfig()
@@ -636,7 +636,7 @@ def _lines_of(root) -> dict[tuple, int]:
     alias is not walked again: the map grows with the file, not with what aliases expand to."""
     lines: dict[tuple, int] = {}
     seen: set[int] = set()
-    todo = [(root, ())] if root is not None else []
+    todo: list[tuple[Any, tuple]] = [(root, ())] if root is not None else []
     while todo:
         node, path = todo.pop()
         lines.setdefault(path, node.start_mark.line + 1)

@@ -139,7 +139,7 @@ class MotionController(Node):
     INACTIVE, ACTIVE, FAULT = _INACTIVE, _ACTIVE, _FAULT
     state_names = {s.value: s.name for s in ControllerState}
     #: {fault name: flag}
-    fault_masks = {f.name.lower(): int(f) for f in ControllerFault}
+    fault_masks = {str(f.name).lower(): int(f) for f in ControllerFault}
 
     def __init__(self, cfg: RobotConfig, bus: can.BusABC, name: str = "controller", host=None, client=None):
 
@@ -291,7 +291,8 @@ class MotionController(Node):
             return
         if tr.to == _ACTIVE and s != _ACTIVE:           # activation
             self._state = _ACTIVE
-            t_active = min(self._tw_time, now) if event == ControllerEvent.TWIST else now
+            t_tw = self._tw_time
+            t_active = min(t_tw, now) if event == ControllerEvent.TWIST and t_tw is not None else now
             self.supervision.activated(t_active)
             self._zero_outputs()
             self._drv_tx.extend(tr.drivers)

@@ -126,7 +126,7 @@ class MotorDriver(Node):
     DISABLED, ENABLED, FAULT = _DISABLED, _ENABLED, _FAULT
     state_names = {s.value: s.name for s in DriverState}
     #: {error name: flag}
-    error_bits = {e.name.lower(): int(e) for e in DriverError}
+    error_bits = {str(e.name).lower(): int(e) for e in DriverError}
     #: flags that latch FAULT (all but the watchdog)
     latched_mask = int(LATCHED)
 
@@ -331,8 +331,8 @@ class MotorDriver(Node):
         if new:
             for e in DriverError:
                 if new & e:
-                    self.fault_log.append((now, e.name.lower()))
-                    log.warning("%s: FAULT %s at t=%.6f", self.name, e.name.lower(), now)
+                    self.fault_log.append((now, str(e.name).lower()))
+                    log.warning("%s: FAULT %s at t=%.6f", self.name, str(e.name).lower(), now)
 
     def _overrun(self, dc: int, dt: float, now: float) -> int:
         """A tick gap the counter cannot bridge: re-synchronise (the estimator's best guess) and

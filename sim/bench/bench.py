@@ -15,6 +15,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import can
 import numpy as np
@@ -60,19 +61,18 @@ class WireTap:
         self._wstart = 0
         self._wbits = 0
         self.peak_pct = 0.0
-        set_monitor = getattr(bus, "set_monitor", None)
-        self._monitored = callable(set_monitor)
-        if self._monitored:
-            set_monitor(self.frames.append)
+        self._monitored = isinstance(bus, LockstepBus)
+        if isinstance(bus, LockstepBus):
+            bus.set_monitor(self.frames.append)
             self._stats_bits = bus.stats.bits   # the channel's bit count at the last drain
 
     def restart(self) -> None:
         """The channel's statistics started over (a reset before the run): count from there."""
-        if self._monitored:
+        if isinstance(self.bus, LockstepBus):
             self._stats_bits = self.bus.stats.bits
 
     def drain(self, now: float) -> None:
-        if self._monitored:
+        if isinstance(self.bus, LockstepBus):
             bits = self.bus.stats.bits  # (runs the wire up to `now`: frames that ended by now)
             b = bits - self._stats_bits
             self._stats_bits = bits
@@ -262,6 +262,7 @@ class Bench:
                 self._streams.append([now + ev.period_s, ev.period_s, end, msg])
 
     def _inject(self, msg: can.Message) -> None:
+        assert self.rogue is not None   # (made when the scenario has inject events)
         try:
             self.rogue.send(msg)
         except (can.CanError, OSError, ValueError) as exc:  # a full queue: as on a real bus
@@ -322,7 +323,8 @@ class Bench:
         return RunResult(telemetry=tel, frames=self.tap.frames, wall_s=wall, sim_s=self.duration_s,
                          event_times=self.event_times, bus_bits=self.tap.bits_total,
                          bus_load_peak_pct=self.tap.peak_pct, scheduler_stats=stats, nodes=nodes,
-                         start_pose=tuple(cfg.plant.initial_pose[:2]) + (math.radians(cfg.plant.initial_pose[2]),),
+                         start_pose=(cfg.plant.initial_pose[0], cfg.plant.initial_pose[1],
+                                     math.radians(cfg.plant.initial_pose[2])),
                          overruns=overruns, realtime_policy=granted.as_dict() if granted else None,
                          event_slots=[None if e.wheel is None else self._wheel_slot(e.wheel)
                                       for e in self.scenario.events])
@@ -337,8 +339,10 @@ class Bench:
         # Not on other interfaces: python-can's generic software filter drops a rejected frame
         # inside recv(timeout=0) and returns None, which would end a node's poll early.
 
-        for node, bus in [(self.controller, self.controller.bus), *((d, d.bus) for d in self.drivers),
-                          (self.host, self.host.sender.bus)]:
+        nodes: list[tuple[Any, can.BusABC]] = [(self.controller, self.controller.bus),
+                                                *((d, d.bus) for d in self.drivers),
+                                                (self.host, self.host.sender.bus)]
+        for node, bus in nodes:
             inner = getattr(bus, "inner", bus)  # behind a fault injector, if any
             if isinstance(inner, LockstepBus):
                 bus.set_filters(node.acceptance_filters())
@@ -383,7 +387,7 @@ class Bench:
                 for item in [e for e in ends if e[0] <= due]:
                     ends.remove(item)
                     self._end_event(pending[item[1]][1])
-            if self._rogue_drain:
+            if self._rogue_drain and self.rogue is not None:
                 while self.rogue.recv(0.0) is not None:
                     pass
             if self._streams:

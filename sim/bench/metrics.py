@@ -99,7 +99,7 @@ def phase_table(tel: dict, scenario: Scenario, start_pose, settle_s: float = 0.5
 def _at_index(t: np.ndarray, at_s: float | None) -> int:
     if at_s is None:
         return len(t) - 1
-    return int(min(np.searchsorted(t, at_s - 1e-9), len(t) - 1))
+    return min(int(np.searchsorted(t, at_s - 1e-9)), len(t) - 1)
 
 
 def check(exp: Expectation, tel: dict, scenario: Scenario, event_times: list[float],
@@ -112,6 +112,7 @@ def check(exp: Expectation, tel: dict, scenario: Scenario, event_times: list[flo
     kind = exp.kind
     name = exp.name or kind
     if kind == "pose":
+        assert exp.pose is not None
         x, y, hdeg = exp.pose
         dx = float(tel["true_x"][k] - x)
         dy = float(tel["true_y"][k] - y)
@@ -126,6 +127,7 @@ def check(exp: Expectation, tel: dict, scenario: Scenario, event_times: list[flo
         passed = got == exp.controller_state
         detail = f"controller state at {t[k]:.3f} s is {got}"
     elif kind == "wheels_stopped_within_ms":
+        assert exp.after is not None and exp.wheels_stopped_within_ms is not None   # (the validator's)
         t0 = event_times[exp.after]
         limit = t0 + exp.wheels_stopped_within_ms / 1000.0
         speeds = np.abs(tel["true_wheel_speeds"])  # (T, N)
@@ -156,9 +158,11 @@ def check(exp: Expectation, tel: dict, scenario: Scenario, event_times: list[flo
         cut = [r["phase"] for r in rows if not r["settled"]]   # the run ended before they settled
         rows = [r for r in rows if r["settled"]]
         if rows:
-            worst = max(rows, key=lambda r: r["twist_error"])
-            passed = all(r["twist_error"] <= exp.max_twist_error for r in rows)
-            detail = f"worst phase {worst['phase']}: twist error {worst['twist_error']:.3f}"
+            assert exp.max_twist_error is not None
+            bound = exp.max_twist_error
+            worst_row = max(rows, key=lambda r: r["twist_error"])
+            passed = all(r["twist_error"] <= bound for r in rows)
+            detail = f"worst phase {worst_row['phase']}: twist error {worst_row['twist_error']:.3f}"
         else:
             passed, detail = False, "no phase ran long enough to settle"
         if cut:
@@ -167,6 +171,7 @@ def check(exp: Expectation, tel: dict, scenario: Scenario, event_times: list[flo
         err = odometry_error(tel, start_pose)
         upto = err[: k + 1]
         worst = float(upto.max())
+        assert exp.max_odometry_error_m is not None
         passed = worst <= exp.max_odometry_error_m
         detail = f"odometry error up to {t[k]:.3f} s at most {worst:.3f} m"
     return {"name": name, "kind": kind, "passed": bool(passed), "detail": detail}

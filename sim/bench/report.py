@@ -10,6 +10,8 @@ marked on every time panel.
 
 from __future__ import annotations
 
+from typing import Any
+
 from pathlib import Path
 
 import numpy as np
@@ -81,7 +83,8 @@ def _place(text, candidates, renderer, placed: list, inside=None) -> None:
     """Move `text` to the first candidate position (a callable taking the text) whose bounding box
     overlaps nothing placed so far (and stays inside `inside`, a display bbox), or to the one
     overlapping least; then record its box."""
-    best, best_score = None, None
+    best: Any = candidates[0]
+    best_score: int | None = None
     for c in candidates:
         c(text)
         bb = text.get_window_extent(renderer)
@@ -149,7 +152,7 @@ def figure(tel: dict, phases: list[dict], wheel_names: list[str], title: str,
     events = events or []
     state_names = state_names or {}
     t = tel["t"]
-    fig = plt.figure(figsize=(16, 12.5), layout="constrained")
+    fig: Any = plt.figure(figsize=(16, 12.5), layout="constrained")
     fig.suptitle(title)
     gs = fig.add_gridspec(6, 2, width_ratios=[1.0, 1.45], height_ratios=[0.9, 1.6, 1.1, 1.1, 1.0, 0.9])
     traj = fig.add_subplot(gs[:, 0])
@@ -217,7 +220,8 @@ def figure(tel: dict, phases: list[dict], wheel_names: list[str], title: str,
         wheels.plot(t, meas[:, i], color=c, lw=1.0, zorder=3, label=f"{name} measured")
     wheels.set_ylabel("wheel speed (rad/s)")
     wheels.set_title("wheel speeds: setpoint (wide, pale) and measured by the drivers (thin, on top)", fontsize=10)
-    handles = [Line2D([], [], color=colours[i % len(colours)], lw=2, label=n) for i, n in enumerate(wheel_names)]
+    handles: list[Any] = [Line2D([], [], color=colours[i % len(colours)], lw=2, label=n)
+                          for i, n in enumerate(wheel_names)]
     handles += [Line2D([], [], color="0.4", lw=3.2, alpha=0.35, label="setpoint"),
                 Line2D([], [], color="0.2", lw=1.0, label="measured (driver feedback)")]
     if events:
@@ -283,10 +287,11 @@ def figure(tel: dict, phases: list[dict], wheel_names: list[str], title: str,
     # lay out once, freeze it, then place every label against what the renderer measures
     fig.canvas.draw()
     fig.set_layout_engine("none")
-    renderer = fig.canvas.get_renderer()
+    renderer: Any = fig.canvas.get_renderer()
     labels = fig._holocart_labels = {"trajectory": [], "timeline": [], "wheels": []}
 
-    placed: list = [traj.get_legend().get_window_extent(renderer)]
+    legend: Any = traj.get_legend()
+    placed: list = [legend.get_window_extent(renderer)]
     marks = list(starts) + [p for p, _ in ev_at] + ([(float(tx[0]), float(ty[0])), (float(tx[-1]), float(ty[-1]))]
                                                    if len(t) else [])
     for mx, my in marks:   # markers are obstacles too: 12 px squares around each
@@ -296,8 +301,9 @@ def figure(tel: dict, phases: list[dict], wheel_names: list[str], title: str,
     extent = max(extent, np.ptp(np.concatenate([ty, tel["odom_y"]])) if len(t) else 1.0, 1e-3)
     items = [(p, n, "0.15") for p, n in _group_by_place(starts, names, 0.02 * extent)]
     items += [(p, n, EVENT_COLOUR) for p, n in ev_at]
-    for p, n, colour in items:
-        txt = traj.annotate(n, p, xytext=(0, 0), textcoords="offset points", fontsize=7.5, color=colour,
+    txt: Any
+    for pos, label, colour in items:
+        txt = traj.annotate(label, pos, xytext=(0, 0), textcoords="offset points", fontsize=7.5, color=colour,
                             bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.75))
         cands = [_at(*c) for c in _offsets()]
         _place(txt, cands, renderer, placed, inside=traj.get_window_extent(renderer))

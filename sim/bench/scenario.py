@@ -15,14 +15,14 @@ from typing import Annotated, Literal, Union
 
 from pydantic import Field, field_validator, model_validator
 
-from holocart.firmware.config import Bounded, ConfigError, ConfigModel, FieldError, line_map, read_yaml, validate
+from holocart.firmware.config import ConfigError, ConfigModel, FieldError, line_map, read_yaml, validate
 
 PosFloat = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
-Time = Bounded(ge=0.0, le=100_000.0)           # s from the start of the run
-Span = Bounded(gt=0.0, le=100_000.0)           # s
-Speed = Bounded(ge=-100.0, le=100.0)           # m/s or rad/s of a commanded twist
-Tolerance = Bounded(gt=0.0, le=10_000.0)
+Time = Annotated[float, Field(ge=0.0, le=100_000.0)]           # s from the start of the run
+Span = Annotated[float, Field(gt=0.0, le=100_000.0)]           # s
+Speed = Annotated[float, Field(ge=-100.0, le=100.0)]           # m/s or rad/s of a commanded twist
+Tolerance = Annotated[float, Field(gt=0.0, le=10_000.0)]
 
 #: times closer than this are the same instant (sums of phase lengths in floating point)
 TIME_EPS_S = 1e-9
@@ -36,7 +36,7 @@ class Phase(ConfigModel):
     """
 
     name: Annotated[str, Field(min_length=1)]
-    for_s: Bounded(gt=0.0, le=3600.0)
+    for_s: Annotated[float, Field(gt=0.0, le=3600.0)]
     twist: tuple[Speed, Speed, Speed] = (0.0, 0.0, 0.0)
     frame: Literal["body", "field"] = "body"
     stream: bool = True
@@ -55,9 +55,9 @@ class Event(ConfigModel):
     for_s: Span | None = None
     ids: list[Annotated[int, Field(ge=0, le=0x7FF)]] | None = Field(default=None, max_length=2048)
     probability: Annotated[float, Field(ge=0, le=1)] = 1.0
-    delay_s: Bounded(ge=0.0, le=10.0) = 0.0
+    delay_s: Annotated[float, Field(ge=0.0, le=10.0)] = 0.0
     wheel: WheelRef | None = None
-    friction_mu: Bounded(ge=0.0, le=10.0) | None = None
+    friction_mu: Annotated[float, Field(ge=0.0, le=10.0)] | None = None
     frame_id: Annotated[int, Field(ge=0, le=0x7FF)] | None = None   # inject: a rogue node's frame
     data: str | None = None                                         # inject: payload as hex
     period_s: Span | None = None                                # inject: repeat until for_s ends
@@ -112,12 +112,12 @@ class Expectation(ConfigModel):
 
     name: str | None = None
     at_s: Time | None = None
-    pose: tuple[Bounded(ge=-10_000.0, le=10_000.0), Bounded(ge=-10_000.0, le=10_000.0),
-                Bounded(ge=-360.0, le=360.0)] | None = None
+    pose: tuple[Annotated[float, Field(ge=-10_000.0, le=10_000.0)], Annotated[float, Field(ge=-10_000.0, le=10_000.0)],
+                Annotated[float, Field(ge=-360.0, le=360.0)]] | None = None
     tolerance_m: Tolerance = 0.05
-    tolerance_deg: Bounded(gt=0.0, le=360.0) = 5.0
+    tolerance_deg: Annotated[float, Field(gt=0.0, le=360.0)] = 5.0
     controller_state: Literal["INACTIVE", "ACTIVE", "FAULT"] | None = None
-    wheels_stopped_within_ms: Bounded(gt=0.0, le=1e8) | None = None
+    wheels_stopped_within_ms: Annotated[float, Field(gt=0.0, le=1e8)] | None = None
     after: Annotated[int, Field(ge=0)] | None = None
     wheels: Literal["all", "others"] = "all"
     stop_tolerance_rad_s: Tolerance = 0.05
@@ -214,6 +214,7 @@ class Scenario(ConfigModel):
         if x.at_s is None and x.kind in ("pose", "controller_state") and end_s < self.duration_s - TIME_EPS_S:
             return f"checks the scenario's end ({self.duration_s:g} s); this run ends at {end_s:g} s"
         if x.kind == "wheels_stopped_within_ms":
+            assert x.after is not None and x.wheels_stopped_within_ms is not None   # (the validator's)
             ev = self.events[x.after]
             if ev.at_s >= end_s - TIME_EPS_S:
                 return f"event {x.after} ({ev.do} at {ev.at_s:g} s) is after the end of this run ({end_s:g} s)"

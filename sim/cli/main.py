@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.metadata
 import logging
 import os
 import sys
+from typing import NoReturn
 
 import can
 
@@ -27,10 +29,17 @@ COMMANDS = {
 }
 
 
+def _version() -> str:
+    try:
+        return importlib.metadata.version("holocart")
+    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - run from a bare checkout
+        return "unknown (not installed)"
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with the project's exit code for bad usage (2) and a one-line message."""
 
-    def error(self, message: str) -> None:  # pragma: no cover - argparse calls sys.exit itself
+    def error(self, message: str) -> NoReturn:  # pragma: no cover - argparse calls sys.exit itself
         self.exit(2, f"holocart: error: {message}\n")
 
 
@@ -48,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="holocart", description=DESCRIPTION, epilog=EPILOG,
                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    parser.add_argument("--version", action="version", version=f"holocart {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, (target, help_text) in COMMANDS.items():
         module, _, attr = target.partition(":")

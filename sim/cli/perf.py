@@ -27,6 +27,7 @@ import platform
 import statistics
 import time
 from pathlib import Path
+from typing import Any
 
 from holocart.firmware.config import load_robot
 from holocart.firmware.errors import UsageError
@@ -65,7 +66,7 @@ def lockstep(cfg, seconds: float, repeat: int) -> dict:
     from holocart.sim.bench.bench import Bench
     from holocart.sim.bench.scenario import demo
 
-    out = {}
+    out: dict[str, Any] = {}
     for iface in ("lockstep", "virtual"):
         rtf = []
         for _ in range(repeat):
@@ -164,7 +165,7 @@ def measure(args) -> dict:
         raise UsageError(f"--repeat: must be >= 1, got {args.repeat}")
     rt_args.check_seconds(args.sim_seconds, "--sim-seconds", most=3600.0)
     rt_args.check_seconds(args.rt_seconds, "--rt-seconds", zero=True, most=3600.0)
-    res = {"machine": machine(), "config": cfg.name}
+    res: dict[str, Any] = {"machine": machine(), "config": cfg.name}
     res["lockstep"] = lockstep(cfg, args.sim_seconds, max(1, args.repeat))
     rows = codec_bench()
     res["codec"] = {"per_message": rows,

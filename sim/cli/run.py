@@ -136,7 +136,7 @@ def log_messages(frames, channel: str, epoch: float | None, wall_start: float | 
                 t -= wall_start
             base = wall_start if epoch is None else epoch
         else:
-            base = epoch
+            base = 0.0 if epoch is None else epoch
         out = copy.copy(msg)
         out.timestamp = base + t
         out.channel = channel

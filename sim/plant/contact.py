@@ -70,8 +70,10 @@ class ContactSolver:
             if not self.singular or self._consistent(s, lam, bounds):
                 self.calls["direct"] += 1
                 return lam
-        lam = self.active_set(s, bounds)
-        if lam is not None and (not self.singular or self._consistent(s, lam, bounds)):
+        found = self.active_set(s, bounds)
+        if found is not None:
+            lam = found
+        if found is not None and (not self.singular or self._consistent(s, lam, bounds)):
             self.calls["active_set"] += 1
             return lam
         self.calls["gauss_seidel"] += 1
