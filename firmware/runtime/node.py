@@ -12,6 +12,7 @@ from collections import Counter
 from typing import Callable
 
 import can
+from can.typechecking import CanFilter
 
 from holocart.bus.codec import MessageCodec, Protocol
 
@@ -123,7 +124,7 @@ class Node:
         """Frames rejected since the counter stood at `base` (for the wrapping wire counters)."""
         return sum(self.rejected.values()) - base
 
-    def acceptance_filters(self) -> list[dict]:
+    def acceptance_filters(self) -> list[CanFilter]:
         """python-can `can_filters` passing exactly the ids this node has a handler for, and its
         own transmit ids (to notice another node using them): what its CAN controller's hardware
         acceptance filters would be programmed with.
@@ -134,7 +135,7 @@ class Node:
         `rx_ignored` / `rejected`.
         """
         ids = set(self.handlers) | set(self.tx_ids)
-        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(ids)]
+        return [CanFilter(can_id=i, can_mask=0x7FF, extended=False) for i in sorted(ids)]
 
     # --- transmit side ----------------------------------------------------------------------------
     def send(self, codec: MessageCodec, values, now: float) -> bool:

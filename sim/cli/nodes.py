@@ -11,6 +11,10 @@ Without --bus they use python-can's own configuration (CAN_INTERFACE / CAN_CHANN
 CAN_BITRATE, ~/.canrc) when it names an interface, else the robot config's bus section: the
 machine's adapter is set up once for every python-can program, the robot file travels between
 machines (bus.factory.resolve_bus).
+
+The nodes themselves are assembled by holocart.sim.bench.nodes; this module parses, opens buses,
+prints and runs. Its heavier imports (the plant, the nodes) are made inside each command, so that
+`holocart twist` or `estop` starts without loading pymunk.
 """
 
 from __future__ import annotations
@@ -94,26 +98,6 @@ def _origin(choice) -> str:
     return " (from python-can's configuration)" if choice.source == "python-can config" else ""
 
 
-def _accept_only_own_frames(bus, node) -> None:
-    """Program the bus with the node's acceptance filters (SocketCAN: in the kernel).
-
-    The emulated drivers share one process but each has its own socket, as separate boards have
-    their own transceivers; without a filter every driver socket also receives every other
-    driver's feedback and all controller status traffic only to drop it, ~7x the useful receive
-    work, which is what costs on a slow host such as User-Mode Linux. (The controller keeps
-    seeing everything: its ControllerState.rejected counts foreign and malformed frames.)
-    Only where the interface filters below python-can (SocketCAN: the kernel): python-can's
-    software filtering makes a non-blocking recv() return None at the first rejected frame, so
-    a node draining its queue would stop early and see its setpoints a tick late.
-    """
-    try:
-        from can.interfaces.socketcan import SocketcanBus
-    except ImportError:  # pragma: no cover - python-can without socketcan support
-        return
-    if isinstance(bus, SocketcanBus):
-        bus.set_filters(node.acceptance_filters())
-
-
 def _check_duration(args) -> None:
     rt_args.check_seconds(args.duration, "--duration")
 
@@ -179,8 +163,7 @@ class controller:
 
     @staticmethod
     def run(args) -> int:
-        from holocart.firmware.controller.node import MotionController
-        from holocart.firmware.runtime.scheduler import Scheduler
+        from holocart.sim.bench.nodes import ControllerSide
 
         cfg = load_robot(args.config, args.set)
         clock = _clock(args)  # bad options fail before the bus is opened
@@ -188,16 +171,11 @@ class controller:
         _check_duration(args)
         bus = _open(choice, args)
         try:
-            node = MotionController(cfg, bus)
-
-            def build():
-                sched = Scheduler(clock, catch_exceptions=True)
-                sched.add_node(node, 1.0 / cfg.controller.loop_rate_hz)
-                return sched
+            side = ControllerSide.build(cfg, bus)
             print(f"holocart controller: {cfg.name} at {cfg.controller.loop_rate_hz:g} Hz on "
                   f"{bus.channel_info}{_origin(choice)}; Ctrl-C stops", file=sys.stderr, flush=True)
             _note_in_process(choice, "controller")
-            return _run_realtime(build, clock, args, lambda: {"controller": node.counters()}, "controller")
+            return _run_realtime(lambda: side.schedule(clock), clock, args, side.report, "controller")
         finally:
             bus.shutdown()
 
@@ -211,9 +189,7 @@ class drivers:
 
     @staticmethod
     def run(args) -> int:
-        from holocart.firmware.driver.node import MotorDriver
-        from holocart.firmware.runtime.scheduler import Scheduler
-        from holocart.sim.plant.plant import Plant
+        from holocart.sim.bench.nodes import DriversSide
 
         cfg = load_robot(args.config, args.set)
         # the emulated world (plant and drivers) pauses over host stalls longer than a few
@@ -221,35 +197,18 @@ class drivers:
         clock = _clock(args, STALL_PERIODS / cfg.drivers.loop_rate_hz)  # (checked before any bus opens)
         choice = _choose(cfg.bus, args, "drivers")
         _check_duration(args)
-        plant = Plant(cfg)
-        buses = []
+        buses: list = []
         try:
-            nodes = []
-            for i in range(len(cfg.wheels)):  # one transceiver per driver, as separate boards
-                buses.append(_open(choice, args))
-                nodes.append(MotorDriver(cfg, i, buses[-1], plant.ports[i]))
-                _accept_only_own_frames(buses[-1], nodes[-1])
-
-            def build():
-                sched = Scheduler(clock, catch_exceptions=True)
-                # the plant steps up to each driver instant in its fixed steps: one wake-up per
-                # driver period (every distinct instant costs a sleep and a spin)
-                sched.add("plant", max(cfg.plant.step_s, 1.0 / cfg.drivers.loop_rate_hz), plant.advance)
-                for d in nodes:
-                    sched.add_node(d, 1.0 / cfg.drivers.loop_rate_hz, name=f"driver{d.node_id}")
-                return sched
-            print(f"holocart drivers: {cfg.name}, {len(nodes)} drivers (node ids "
-                  f"{', '.join(str(d.node_id) for d in nodes)}) at {cfg.drivers.loop_rate_hz:g} Hz on "
+            side = DriversSide.build(cfg, lambda: _open(choice, args), buses)
+            print(f"holocart drivers: {cfg.name}, {len(side.nodes)} drivers (node ids "
+                  f"{', '.join(str(i) for i in side.node_ids)}) at {cfg.drivers.loop_rate_hz:g} Hz on "
                   f"{buses[0].channel_info}{_origin(choice)}; Ctrl-C stops", file=sys.stderr, flush=True)
             _note_in_process(choice, "drivers")
 
             def report():
-                t = plant.truth()
-                return {"drivers": {d.node_id: d.counters() for d in nodes},
-                        "truth": {"x": t.x, "y": t.y, "heading": t.heading, "vx": t.vx, "vy": t.vy, "wz": t.wz},
-                        "clock": {"max_gap_s": clock.max_gap_s, "pauses": clock.pauses,
-                                  "paused_s": clock.paused_s}}
-            return _run_realtime(build, clock, args, report, "drivers")
+                return {**side.report(), "clock": {"max_gap_s": clock.max_gap_s, "pauses": clock.pauses,
+                                                   "paused_s": clock.paused_s}}
+            return _run_realtime(lambda: side.schedule(clock), clock, args, report, "drivers")
         finally:
             for b in buses:
                 b.shutdown()
