@@ -53,7 +53,7 @@ from holocart.firmware.controller.limiter import TwistLimiter
 from holocart.firmware.controller.odometry import Odometry
 from holocart.firmware.controller.supervision import Supervision
 from holocart.firmware.model.dynamics import Dynamics, inertial_accel
-from holocart.firmware.profiles import driver_client, host_wire
+from holocart.firmware.profiles import DriverClient, HostWire, driver_client, host_wire
 from holocart.firmware.runtime.node import Node
 
 log = logging.getLogger(__name__)
@@ -141,7 +141,8 @@ class MotionController(Node):
     #: {fault name: flag}
     fault_masks = {str(f.name).lower(): int(f) for f in ControllerFault}
 
-    def __init__(self, cfg: RobotConfig, bus: can.BusABC, name: str = "controller", host=None, client=None):
+    def __init__(self, cfg: RobotConfig, bus: can.BusABC, name: str = "controller",
+                 host: type[HostWire] | None = None, client: type[DriverClient] | None = None):
 
         host_cls = host if host is not None else host_wire(cfg)
         client_cls = client if client is not None else driver_client(cfg)

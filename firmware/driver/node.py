@@ -73,7 +73,7 @@ from holocart.firmware.driver.monitors import (
 from holocart.firmware.driver.stop_ramp import STOP_HOLD_MAX_S, STOP_SETTLE_S, StopRamp
 from holocart.firmware.driver.velocity_pi import INTEGRATOR_BLEED_S, VelocityPI
 from holocart.firmware.driver.watchdog import Watchdog
-from holocart.firmware.profiles import driver_wire
+from holocart.firmware.profiles import DriverWire, driver_wire
 from holocart.firmware.runtime.node import Node
 from holocart.firmware.runtime.port import MotorPort
 
@@ -130,7 +130,8 @@ class MotorDriver(Node):
     #: flags that latch FAULT (all but the watchdog)
     latched_mask = int(LATCHED)
 
-    def __init__(self, cfg: RobotConfig, slot: int, bus: can.BusABC, port: MotorPort, wire=None):
+    def __init__(self, cfg: RobotConfig, slot: int, bus: can.BusABC, port: MotorPort,
+                 wire: type[DriverWire] | None = None):
         if not 0 <= slot < len(cfg.wheels):
             raise ValueError(f"wheel slot {slot} out of range: the robot has {len(cfg.wheels)} wheels")
 

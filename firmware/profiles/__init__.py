@@ -10,26 +10,28 @@ a watchdog. One module per protocol and node side; this registry finds them by n
 from __future__ import annotations
 
 from holocart.firmware.config import RobotConfig
+from holocart.firmware.profiles.base import DriverClient, DriverWire, HostWire
 from holocart.firmware.profiles.holocart.client import HolocartDriverClient
 from holocart.firmware.profiles.holocart.driver import HolocartDriverWire
 from holocart.firmware.profiles.holocart.host import HolocartHostWire
 
-__all__ = ["DRIVER_WIRES", "DRIVER_CLIENTS", "driver_wire", "driver_client", "host_wire"]
+__all__ = ["DRIVER_WIRES", "DRIVER_CLIENTS", "driver_wire", "driver_client", "host_wire",
+           "DriverWire", "DriverClient", "HostWire"]
 
 #: drivers.protocol -> the emulated driver's profile
-DRIVER_WIRES = {"holocart": HolocartDriverWire}
+DRIVER_WIRES: dict[str, type[DriverWire]] = {"holocart": HolocartDriverWire}
 #: drivers.protocol -> the controller's client for such drivers
-DRIVER_CLIENTS = {"holocart": HolocartDriverClient}
+DRIVER_CLIENTS: dict[str, type[DriverClient]] = {"holocart": HolocartDriverClient}
 
 
-def driver_wire(cfg: RobotConfig) -> type[HolocartDriverWire]:
+def driver_wire(cfg: RobotConfig) -> type[DriverWire]:
     return DRIVER_WIRES[cfg.drivers.protocol]
 
 
-def driver_client(cfg: RobotConfig) -> type[HolocartDriverClient]:
+def driver_client(cfg: RobotConfig) -> type[DriverClient]:
     return DRIVER_CLIENTS[cfg.drivers.protocol]
 
 
-def host_wire(cfg: RobotConfig) -> type[HolocartHostWire]:
+def host_wire(cfg: RobotConfig) -> type[HostWire]:
     """The controller's host frames (twist, commands, e-stop, state, odometry): holocart's own."""
     return HolocartHostWire
