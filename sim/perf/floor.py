@@ -80,7 +80,7 @@ def _loop(cfg, seconds, twist, proto, kin, n, cc, dc, plant, ports, clock, ctl_b
     sp_torque = [0.0] * n
     sp = [0.0] * n
     tq = [0.0] * n
-    fb_pos = [None] * n
+    fb_pos: list[int | None] = [None] * n
     fb_speed = [0.0] * n
     x = y = psi = 0.0
     cv = (0.0, 0.0, 0.0)
@@ -138,8 +138,9 @@ def _loop(cfg, seconds, twist, proto, kin, n, cc, dc, plant, ports, clock, ctl_b
         dphi = [0.0] * n
         while (m := ctl_bus.recv(0.0)) is not None:
             aid = m.arbitration_id
-            slot = fb_slot.get(aid)
-            if slot is not None:
+            fslot = fb_slot.get(aid)
+            if fslot is not None:
+                slot = fslot
                 pos, spd, _cur, _st, _er = fb[slot].decode_seq(m.data)
                 last = fb_pos[slot]
                 if last is not None:
