@@ -199,7 +199,8 @@ def resolve_bus(bus_cfg: Any, spec: str | None = None, *, python_can: bool = Fal
             channel = l_chan
         options.update(l_kwargs)
     if interface not in known_interfaces():
-        raise BusError(f"unknown CAN interface {interface!r} (known: {', '.join(known_interfaces())})")
+        hint = f"; {_INSTALL[interface]}" if interface in _INSTALL else ""
+        raise BusError(f"unknown CAN interface {interface!r} (known: {', '.join(known_interfaces())}){hint}")
     kwargs: dict[str, Any] = {}
     if channel is not None:
         kwargs["channel"] = channel
@@ -210,10 +211,49 @@ def resolve_bus(bus_cfg: Any, spec: str | None = None, *, python_can: bool = Fal
         b = kwargs["bitrate"]
         if isinstance(b, bool) or not isinstance(b, int) or not MIN_BITRATE <= b <= MAX_BITRATE:
             raise BusError(f"bitrate must be an integer {MIN_BITRATE}..{MAX_BITRATE} bit/s ({source}), got {b!r}")
+    _check_network(interface, kwargs, source)
     if interface == "lockstep" and clock is not None:
         kwargs["clock"] = clock
     kwargs.update(extra)
     return BusChoice(interface, kwargs, source)
+
+
+#: interfaces that are a package away, and the package
+_INSTALL = {"remote": "the remote interface is PyPI's python-can-remote: pip install python-can-remote"}
+
+
+def _check_network(interface: str, kwargs: dict[str, Any], source: str) -> None:
+    """The network interfaces that put nodes on other hosts on one bus need their address: said in
+    one line here instead of as the interface's own TypeError when it is opened.
+
+    - ``remote`` (python-can-remote): the server's websocket URL as the channel,
+      ``remote:ws://HOST:PORT/`` (``wss://`` with TLS);
+    - ``socketcand``: the daemon's host and port and the CAN channel on that host,
+      ``socketcand:can0,host=HOST,port=29536``.
+    """
+    if interface == "remote":
+        from urllib.parse import urlsplit
+
+        url = kwargs.get("channel")
+        example = "e.g. --bus remote:ws://192.0.2.10:54701/"
+        if not isinstance(url, str) or not url:
+            raise BusError(f"the remote interface needs the server's websocket URL as its channel ({source}), {example}")
+        parts = urlsplit(url)
+        try:
+            port = parts.port
+        except ValueError:
+            port = None
+        if parts.scheme not in ("ws", "wss") or not parts.hostname or port is None:
+            raise BusError(f"remote channel {url!r} ({source}): expected ws://HOST:PORT/ or wss://HOST:PORT/, {example}")
+    elif interface == "socketcand":
+        example = "e.g. --bus socketcand:can0,host=192.0.2.10,port=29536"
+        missing = [k for k in ("channel", "host", "port") if kwargs.get(k) in (None, "")]
+        if missing:
+            raise BusError(f"the socketcand interface needs {', '.join(missing)} ({source}): the daemon's host and "
+                           f"port and the CAN channel there, {example}")
+        port = kwargs["port"]
+        if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
+            raise BusError(f"socketcand port must be an integer 1..65535 ({source}), got {port!r}")
 
 
 def bus_kwargs(bus_cfg: Any, spec: str | None = None, clock: Callable[[], float] | None = None,

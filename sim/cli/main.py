@@ -24,6 +24,8 @@ COMMANDS = {
     "twist": ("holocart.sim.cli.nodes:twist", "send a twist stream (VX VY WZ) to a running controller"),
     "estop": ("holocart.sim.cli.nodes:estop", "send the emergency stop frame"),
     "reset": ("holocart.sim.cli.nodes:reset", "clear a latched controller FAULT"),
+    "sweep": ("holocart.sim.cli.sweep", "many lockstep runs over robots, scenarios, seeds and --set axes, "
+                                        "on a process pool or a Dask cluster"),
     "perf": ("holocart.sim.cli.perf", "measure lockstep speed, codec and plant cost, real-time loop timing"),
 }
 

@@ -1,0 +1,1 @@
+"""Sweeps: many lockstep runs of `holocart run` over a grid or a sample of parameters."""

@@ -1,0 +1,288 @@
+"""From a SPEC to the list of runs: robots x scenarios x axis points x seeds, each validated.
+
+Every run's robot config (the file with the spec's `set:` and the run's axis values applied) and
+every scenario on every robot are validated before any run, so a bad spec fails in one line
+naming the spec's file, line and field (exit 2). A run's id is the hash of what decides its result:
+the robot file's and the scenario file's *contents*, the overrides, the seed, the duration and
+the holocart version. Equal ids are one run (duplicate points are merged).
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import itertools
+import json
+import logging
+import os
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from holocart.firmware.config import (ConfigError, RobotConfig, _check_budget, format_loc, parse_overrides,
+                                      read_yaml, validate, where_is)
+from holocart.sim.sweep.results import figure_names
+from holocart.sim.sweep.spec import Axis, SweepSpec, read_spec
+
+log = logging.getLogger(__name__)
+
+DEMO = "demo"
+#: significant digits of a randomly drawn value (the --set text is what reproduces the run)
+SAMPLE_DIGITS = 6
+
+
+def holocart_version() -> str:
+    """The installed holocart's version (part of every run's id)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("holocart")
+    except PackageNotFoundError:  # pragma: no cover - running from a source tree without install
+        return "0+unknown"
+
+
+def yaml_text(v: Any) -> str:
+    """`v` as the YAML text of a `--set PATH=VALUE`, on one line: what PyYAML's own emitter writes
+    (so it parses back to `v`: 1e-05 keeps its '.0', '12' stays a string, odd characters are
+    escaped)."""
+    text = yaml.safe_dump(v, default_flow_style=True, width=float("inf"), allow_unicode=True)
+    if text.endswith("\n...\n"):
+        text = text[:-4]
+    return text.rstrip("\n")
+
+
+def shown_path(p: Path) -> str:
+    """A path as the user reads it: relative to the working folder when inside it."""
+    try:
+        return os.path.relpath(p) if not os.path.relpath(p).startswith("..") else str(p)
+    except ValueError:  # another drive (Windows)
+        return str(p)
+
+
+@dataclass(frozen=True)
+class InputFile:
+    """A robot or scenario file of the sweep, read once: where, and what it holds."""
+
+    path: str           # absolute
+    shown: str          # as printed (relative to the working folder when inside it)
+    text: str
+    sha256: str
+
+
+@dataclass(frozen=True)
+class Run:
+    """One run of the sweep: `holocart run ROBOT --scenario S --set ... --seed N` in lockstep."""
+
+    id: str
+    robot: InputFile
+    robot_name: str
+    scenario: InputFile | None      # None: the built-in demo
+    scenario_name: str
+    params: dict                    # axis path -> value
+    overrides: tuple[str, ...]      # the spec's set: then the axes', as --set PATH=VALUE
+    seed: int
+    duration_s: float | None
+
+    def argv(self, out: str | None = None, robot: str | None = None, scenario: str | None = None) -> list[str]:
+        """`holocart run` arguments of this run (no plot), with the files at the given paths."""
+        a = ["run", robot or self.robot.shown]
+        if self.scenario is not None:
+            a += ["--scenario", scenario or self.scenario.shown]
+        for s in self.overrides:
+            a += ["--set", s]
+        a += ["--seed", str(self.seed)]
+        if self.duration_s is not None:
+            a += ["--duration", repr(self.duration_s)]
+        if out is not None:
+            a += ["--out", out]
+        return a
+
+
+@dataclass
+class Plan:
+    """The runs of a sweep, in order, with what the results and the plot need to know."""
+
+    spec: SweepSpec
+    source: str
+    text: str
+    name: str
+    axes: list[str]
+    runs: list[Run]
+    merged: int = 0                                   # duplicate points merged into one run
+    warnings: list[str] = field(default_factory=list)
+    figure: str = ""
+    figures: list[str] = field(default_factory=list)  # every figure name the runs have
+    version: str = ""
+
+
+def run_id(robot: InputFile, scenario: InputFile | None, overrides, seed: int, duration_s, version: str) -> str:
+    """The hash of everything that decides a run's result (file contents, never paths)."""
+    key = {"holocart": version, "robot": robot.sha256, "scenario": scenario.sha256 if scenario else DEMO,
+           "set": list(overrides), "seed": seed, "duration_s": duration_s}
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
+
+
+def _read_input(p: Path) -> InputFile:
+    data, text = read_yaml(p)   # bounded and decoded as every holocart file (the errors say where)
+    return InputFile(str(p.resolve()), shown_path(p), text, hashlib.sha256(p.read_bytes()).hexdigest())
+
+
+def _files(patterns: list[str], field_name: str, base: Path, source: str, text: str, allow_demo: bool) -> list:
+    """The files a list of paths or glob patterns (relative to the spec's folder) names, in order,
+    each once; "demo" is the built-in scenario."""
+    out: list = []
+    seen: set[str] = set()
+    for i, pat in enumerate(patterns):
+        if allow_demo and pat == DEMO:
+            if DEMO not in seen:
+                seen.add(DEMO)
+                out.append(None)
+            continue
+        full = pat if os.path.isabs(pat) else str(base / pat)
+        hits = sorted(glob.glob(full)) if glob.has_magic(pat) else ([full] if os.path.exists(full) else [])
+        hits = [h for h in hits if os.path.isfile(h)]
+        if not hits:
+            where = where_is((field_name, i), source, text)
+            what = "no file matches" if glob.has_magic(pat) else "no such file"
+            raise ConfigError(f"{where}: {field_name}[{i}]: {what} {pat!r} (paths are relative to the spec's "
+                              f"folder, {shown_path(base) or '.'})")
+        for h in hits:
+            key = str(Path(h).resolve())
+            if key not in seen:
+                seen.add(key)
+                out.append(Path(h))
+    return out
+
+
+def _points(spec: SweepSpec) -> list[dict]:
+    """The axis points: the grid of every axis's values, or `samples` draws."""
+    axes = spec.axes
+    if not axes:
+        return [{}]
+    if spec.samples is None:
+        grids = [ax.grid_values() for ax in axes.values()]
+        return [dict(zip(axes, combo)) for combo in itertools.product(*grids)]
+    import numpy as np
+
+    n = spec.samples
+    cols: dict[str, list] = {}
+    for path, ax in axes.items():
+        seed = ax.seed if ax.seed is not None else spec.sample_seed
+        rng = np.random.default_rng([seed, zlib.crc32(path.encode())])   # an axis's draws do not change
+        cols[path] = _draw(ax, rng, n)                                   # when another axis is added
+    return [{p: cols[p][i] for p in axes} for i in range(n)]
+
+
+def _draw(ax: Axis, rng, n: int) -> list:
+    import numpy as np
+
+    def tidy(x: float) -> float:
+        return float(f"{x:.{SAMPLE_DIGITS}g}")
+
+    if not ax.is_random:
+        vals = ax.grid_values()
+        return [vals[int(i)] for i in rng.integers(0, len(vals), size=n)]
+    if ax.random == "uniform":
+        return [tidy(x) for x in rng.uniform(ax.low, ax.high, size=n)]
+    if ax.random == "loguniform":
+        return [tidy(x) for x in np.exp(rng.uniform(np.log(ax.low), np.log(ax.high), size=n))]
+    if ax.random == "integers":
+        return [int(x) for x in rng.integers(int(ax.low), int(ax.high) + 1, size=n)]
+    xs = rng.normal(ax.mean, ax.std, size=n)
+    if ax.low is not None or ax.high is not None:
+        xs = np.clip(xs, ax.low if ax.low is not None else -np.inf, ax.high if ax.high is not None else np.inf)
+    return [tidy(x) for x in xs]
+
+
+def _blame(msg: str, spec: SweepSpec, axis_sets: dict[str, str]) -> tuple:
+    """The spec field a config error comes from: the axis or `set:` item whose --set it names."""
+    for path, item in axis_sets.items():
+        if f"--set {item}" in msg:
+            return ("axes", path)
+    for i, item in enumerate(spec.set):
+        if f"--set {item}" in msg:
+            return ("set", i)
+    return ("axes",) if spec.axes else ("set",) if spec.set else ("robots",)
+
+
+def build_plan(path: str | Path, figure: str | None = None) -> Plan:
+    """Read, validate and expand a SPEC into its runs, or raise ConfigError in one line."""
+    source = str(path)
+    spec, text = read_spec(path)
+    base = Path(path).parent
+    version = holocart_version()
+    robot_files = _files(spec.robots, "robots", base, source, text, allow_demo=False)
+    scenario_files = _files(spec.scenarios, "scenarios", base, source, text, allow_demo=True)
+    robots = [_read_input(p) for p in robot_files]
+    scenarios = [None if p is None else _read_input(p) for p in scenario_files]
+    points = _points(spec)
+    seeds = spec.seed_list()
+    warnings: list[str] = []
+    phase_names: set[str] = set()
+    runs: list[Run] = []
+    ids: set[str] = set()
+    merged = 0
+    from holocart.sim.bench.scenario import demo, load_scenario
+
+    for ri, robot in enumerate(robots):
+        data, rtext = read_yaml(robot.path)
+        configs: dict[tuple, RobotConfig] = {}
+
+        def config(overrides: tuple[str, ...], axis_sets: dict[str, str]) -> RobotConfig:
+            if overrides not in configs:
+                try:
+                    d, changed = parse_overrides(data, overrides, robot.shown)
+                    cfg = validate(RobotConfig, d, robot.shown, rtext, changed)
+                    _check_budget(cfg, robot.shown, rtext)
+                except ConfigError as exc:
+                    loc = _blame(str(exc), spec, axis_sets)
+                    if loc == ("robots",):
+                        loc = ("robots", min(ri, len(spec.robots) - 1))
+                    raise ConfigError(f"{where_is(loc, source, text)}: {format_loc(loc)}: {exc}") from None
+                configs[overrides] = cfg
+            return configs[overrides]
+
+        fixed = tuple(spec.set)
+        base_cfg = config(fixed, {})
+        loaded = []
+        for si, sc in enumerate(scenarios):
+            if sc is None:
+                scen = demo()
+            else:
+                w: list[str] = []
+                scen = load_scenario(sc.path, base_cfg, w)
+                warnings.extend(x for x in w if x not in warnings)
+            phase_names.update(p.name for p in scen.phases)
+            loaded.append((sc, scen))
+        for sc, scen in loaded:
+            for point in points:
+                axis_sets = {p: f"{p}={_text(v)}" for p, v in point.items()}
+                overrides = fixed + tuple(axis_sets.values())
+                cfg = config(overrides, axis_sets)
+                for seed in seeds:
+                    rid = run_id(robot, sc, overrides, seed, spec.duration_s, version)
+                    if rid in ids:
+                        merged += 1
+                        continue
+                    ids.add(rid)
+                    runs.append(Run(rid, robot, cfg.name, sc, scen.name, dict(point), overrides, seed,
+                                    spec.duration_s))
+    figures = sorted(set(figure_names(phase_names)))
+    chosen = figure if figure is not None else spec.figure
+    if chosen not in figures:
+        import difflib
+
+        close = difflib.get_close_matches(chosen, figures, n=1, cutoff=0.6)
+        hint = f" (did you mean '{close[0]}'?)" if close else (
+            " (e.g. worst.twist_error, worst.pose_error_m, bus_load_peak, phases.<phase>.twist_error)")
+        where = "--figure" if figure is not None else f"{where_is(('figure',), source, text)}: figure"
+        raise ConfigError(f"{where}: no run has a figure named {chosen!r}{hint}")
+    name = spec.name or Path(path).stem
+    return Plan(spec, source, text, name, list(spec.axes), runs, merged, warnings, chosen, figures, version)
+
+
+def _text(v: Any) -> str:
+    return yaml_text(v)
