@@ -13,7 +13,6 @@ The `remote` and `socketcand` bus specs pass through the bus factory; bad ones a
 
 from __future__ import annotations
 
-import math
 import signal
 import socket
 import subprocess

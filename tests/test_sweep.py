@@ -11,7 +11,6 @@ from __future__ import annotations
 import csv
 import functools
 import json
-import os
 import shlex
 import subprocess
 import sys
@@ -23,7 +22,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sweep_tools import CONFIGS, ROOT, always_raises, counting, kill_once, write_sweep
-from holocart.firmware.config import ConfigError
 from holocart.sim.cli.main import main
 from holocart.sim.sweep import plan as plan_mod
 from holocart.sim.sweep.engine import DASK_MISSING, DaskEngine, EngineError, LocalEngine, parse_engine
@@ -86,6 +84,20 @@ def test_the_shipped_sweeps_validate_and_cover_what_they_say():
     assert {r.scenario_name for r in reg.runs} == scenarios | {"demo"}
     assert len(reg.runs) == len(robots) * (len(scenarios) + 1) * 5
     assert {r.seed for r in reg.runs} == {0, 1, 2, 3, 4}
+
+
+def test_the_readme_shows_the_shipped_pi_friction_spec_as_it_is():
+    import re
+
+    readme = (ROOT / "README.md").read_text()
+    block = next(b for b in re.findall(r"```yaml\n(.*?)```", readme, flags=re.S)
+                 if b.startswith("# configs/sweeps/pi_friction.yaml"))
+    shipped = yaml.safe_load((SWEEPS / "pi_friction.yaml").read_text())
+    shown = yaml.safe_load(block)
+    assert shown == {k: shipped[k] for k in shown} and set(shipped) - set(shown) <= {"description"}
+    for picture in re.findall(r"!\[[^]]*\]\(([^)]+)\)", readme):
+        png = (ROOT / picture).read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n", picture
 
 
 def test_a_grid_crosses_every_axis_in_order_and_a_range_has_both_ends(tmp_path):
@@ -369,7 +381,10 @@ def test_killing_a_local_worker_mid_sweep_loses_no_result_and_records_every_run_
     assert sorted(r["run"] for r in _rows(tmp_path / "out")) == sorted(seen)
 
 
-def test_killing_a_dask_worker_mid_sweep_loses_no_result_and_records_every_run_once(tmp_path):
+def test_killing_a_dask_worker_mid_sweep_loses_no_result_and_records_every_run_once(tmp_path, monkeypatch):
+    from holocart.sim.sweep import engine
+
+    monkeypatch.setattr(engine, "DASK_WINDOW", 1)   # 4 runs submitted ahead: the window refills as runs end
     spec = write_sweep(tmp_path, EIGHT)
     plan = build_plan(spec)
     seen: list[str] = []
@@ -491,14 +506,21 @@ def test_the_progress_line_shows_runs_done_failed_errors_and_eta_on_a_terminal_o
     import io
 
     assert SweepProgress.for_stream(io.StringIO(), 10) is None
-    clock = iter([0.0, 1.0, 1.1, 4.0, 4.5])
+    clock = iter([0.0, 1.0, 4.0, 4.2, 4.5])
     tty = _Tty()
     p = SweepProgress(tty, 10, already=2, wall=lambda: next(clock), min_interval_s=0.5)
-    p.update({"status": "pass"})          # wall 1.0: first write
-    p.update({"status": "fail"})          # wall 1.1: too soon
-    p.update({"status": "error"})         # wall 4.0: 3 runs in 4 s, 5 to go
-    p.close()                             # wall 4.5
+    p.update({"status": "pass"})          # wall 1.0: the first run always shows
+    p.update({"status": "fail"})          # wall 4.0
+    p.update({"status": "error"})         # wall 4.2: too soon after the last line
+    p.close()                             # wall 4.5: shows the last run, ends the line
     lines = tty.text.split("\r")[1:]
     assert len(lines) == 3 and tty.text.endswith("\n")
-    assert "3/10 runs  0 failed  0 errors" in lines[0] and "ETA 0:07" in lines[0]
-    assert "5/10 runs  1 failed  1 errors" in lines[1] and "0.75 runs/s" in lines[1] and "ETA 0:07" in lines[1]
+    assert "3/10 runs  0 failed  0 errors  1.00 runs/s  ETA 0:07" in lines[0]
+    assert "4/10 runs  1 failed  0 errors  0.50 runs/s  ETA 0:12" in lines[1]
+    assert "5/10 runs  1 failed  1 errors  0.67 runs/s  ETA 0:08  (0:04 so far)" in lines[2]
+    assert lines[0].startswith("[" + "#" * 7 + "." * 17 + "]")
+    done = _Tty()
+    q = SweepProgress(done, 1, wall=iter([0.0, 2.0]).__next__)
+    q.update({"status": "pass"})
+    q.close()                             # the line already shows the end: nothing more but the newline
+    assert done.text.count("\r") == 1 and "1/1 runs" in done.text and "done" in done.text

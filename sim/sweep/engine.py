@@ -36,6 +36,8 @@ log = logging.getLogger(__name__)
 MAX_LOSSES = 3
 #: Dask: how often a task whose worker died, or that raised inside Dask, is tried again
 DASK_RETRIES = 2
+#: Dask: at most this many runs submitted ahead of the results (or 2 per worker, if more)
+DASK_WINDOW = 256
 DASK_MISSING = "the Dask engines need Dask: pip install holocart[dask]"
 
 RunFn = Callable[[dict], dict]
@@ -78,8 +80,10 @@ def parse_engine(text: str | None) -> "Engine":
 
 
 def _need_dask() -> None:
+    import importlib
+
     try:
-        import dask.distributed  # noqa: F401
+        importlib.import_module("dask.distributed")
     except ImportError:
         raise EngineError(DASK_MISSING) from None
 
@@ -310,14 +314,30 @@ class DaskEngine(Engine):
     def map(self, fn: RunFn, tasks: list[dict]) -> Iterator[dict]:
         from dask.distributed import as_completed
 
+        if not tasks:
+            return
         client = self._client
-        futures = {}
-        for t in tasks:
+        todo = iter(tasks)
+        futures: dict = {}
+        # a bounded window of submitted runs: each task carries its files' text, and a sweep of
+        # 100 000 runs submitted at once would hold them all in the scheduler
+        window = max(DASK_WINDOW, 2 * (self.workers or len(client.scheduler_info().get("workers", {})) or 1))
+
+        def submit() -> bool:
+            t = next(todo, None)
+            if t is None:
+                return False
             fut = client.submit(fn, t, key=f"holocart-run-{t['run']}", pure=False, retries=self.retries)
             futures[fut] = t
-        self._futures = list(futures)
-        for fut in as_completed(futures):
-            task = futures[fut]
+            return True
+
+        for _ in range(window):
+            if not submit():
+                break
+        self._futures = futures
+        done = as_completed(list(futures))
+        for fut in done:
+            task = futures.pop(fut)
             try:
                 rec = fut.result()
             except Exception as exc:   # KilledWorker after the retries, a worker without holocart, ...
@@ -328,12 +348,14 @@ class DaskEngine(Engine):
                     rec = lost_record(task, f"the run function raised {_why(exc)} (after {self.retries} retries)",
                                       "error")
             fut.release()
+            if submit():
+                done.add(next(reversed(futures)))
             yield rec
 
     def close(self) -> None:
         if self._client is not None:
             try:
-                futs = getattr(self, "_futures", [])
+                futs = list(getattr(self, "_futures", {}))
                 if futs:
                     self._client.cancel(futs)
                 self._client.close()

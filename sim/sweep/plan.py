@@ -86,20 +86,6 @@ class Run:
     seed: int
     duration_s: float | None
 
-    def argv(self, out: str | None = None, robot: str | None = None, scenario: str | None = None) -> list[str]:
-        """`holocart run` arguments of this run (no plot), with the files at the given paths."""
-        a = ["run", robot or self.robot.shown]
-        if self.scenario is not None:
-            a += ["--scenario", scenario or self.scenario.shown]
-        for s in self.overrides:
-            a += ["--set", s]
-        a += ["--seed", str(self.seed)]
-        if self.duration_s is not None:
-            a += ["--duration", repr(self.duration_s)]
-        if out is not None:
-            a += ["--out", out]
-        return a
-
 
 @dataclass
 class Plan:

@@ -164,8 +164,9 @@ def _figure_panel(ax, f: PlotAxis, figure, records) -> None:
         if vals:
             med_x.append(pos[key(v)])
             med_y.append(float(np.median(vals)))
-    if med_x:
-        ax.plot(med_x, med_y, color="black", lw=1.2, marker="_", ms=10, label="median")
+    if med_x:   # a line between the values of a numeric axis, a bar at each category
+        ax.plot(med_x, med_y, color="black", lw=1.2 if numeric else 0, marker="_", ms=10 if numeric else 22,
+                mew=1.5, label="median")
     missing = len(records) - shown
     ys_all = [y for y in (figure_of(r, figure) for r in records) if y is not None]
     if ys_all and min(ys_all) > 0 and max(ys_all) / min(ys_all) >= 100:

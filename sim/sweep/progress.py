@@ -73,6 +73,7 @@ class SweepProgress:
         self._last_write = w
 
     def _write(self, text: str) -> None:
+        self._shown_done = self.done
         pad = max(0, self._shown - len(text))
         self.stream.write("\r" + text + " " * pad)
         self.stream.flush()
@@ -80,6 +81,8 @@ class SweepProgress:
         self.writes += 1
 
     def close(self) -> None:
-        self._write(self.line(self.wall()))
+        """Write the last state (unless the line shows it already) and end the line."""
+        if getattr(self, "_shown_done", None) != self.done:
+            self._write(self.line(self.wall()))
         self.stream.write("\n")
         self.stream.flush()

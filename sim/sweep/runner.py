@@ -97,12 +97,14 @@ def run_sweep(plan: Plan, engine: Engine, out: Path, *, resume: bool = False, li
     for t in todo:   # a stale record never stands for a run about to be made again
         with contextlib.suppress(OSError):
             (Path(t["dir"]) / RECORD).unlink(missing_ok=True)
-    progress = SweepProgress.for_stream(progress_stream, len(tasks), resumed) if progress_stream else None
+    progress = None
     ran: list[dict] = []
     interrupted = False
     elapsed = 0.0
     try:
-        with engine:
+        with engine if todo else contextlib.nullcontext():   # nothing to run: no pool, no cluster
+            if progress_stream is not None:   # from here: the engine's start-up is not the runs' rate
+                progress = SweepProgress.for_stream(progress_stream, len(tasks), resumed)
             t0 = time.monotonic()
             try:
                 for rec in engine.map(run_fn or run_one, todo):
