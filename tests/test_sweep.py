@@ -333,7 +333,8 @@ def test_results_csv_has_a_row_per_run_with_parameters_verdict_and_every_phase_f
         assert float(row["worst.twist_error"]) == max(p["twist_error"] for p in summary["phases"])
     s = json.loads((out / "summary.json").read_text())
     t = s["timing"]
-    assert t["throughput_runs_per_s"] > 0 and t["run_s_mean"] > 0 and t["engine_start_s"] > 0
+    assert t["throughput_runs_per_s"] > 0 and t["run_s_mean"] > 0 and t["engine_start_s"] > 0 and t["cpu_share"] > 0
+    assert all(float(r["cpu_s"]) > 0 and float(r["run_s"]) > 0 for r in rows)
     assert t["overhead_per_run_ms"] is not None and t["overhead_samples"] >= 4 and t["worker_processes"] == 2
 
 

@@ -94,8 +94,9 @@ def run(args) -> int:
     print(f"{s['recorded']} of {s['runs']} runs recorded{resumed}: {s['passed']} passed, {s['failed']} failed, "
           f"{s['errors']} errors" + (f", {s['lost']} lost" if s["lost"] else ""))
     if s["ran"]:
-        print(f"ran {s['ran']} in {t['elapsed_s']:.1f} s on {s['engine']} ({s['workers']} workers): "
-              f"{_fmt(t['throughput_runs_per_s'], ' runs/s')}, {_fmt(t['run_s_mean'], ' s')} per run, "
+        print(f"ran {s['ran']} in {t['elapsed_s']:.1f} s on {s['engine']} ({s['workers']} worker{'s' * (s['workers'] != 1)}): "
+              f"{_fmt(t['throughput_runs_per_s'], ' runs/s')}, {_fmt(t['run_s_mean'], ' s')} per run "
+              f"({_fmt(t['cpu_share'] and 100 * t['cpu_share'], ' %', 2)} of it on a CPU), "
               f"engine overhead {_fmt(t['overhead_per_run_ms'], ' ms')} per run, start-up "
               f"{t['engine_start_s']:.2f} s" + (f", {t['worker_losses']} workers lost"
                                                  if t["worker_losses"] else ""))

@@ -30,8 +30,9 @@ PHASE_FIGURES = ("twist_error", "twist_error_max", "pose_error_m", "odometry_err
 PHASE_FIELDS = ("start_s", "end_s", "frame", *PHASE_FIGURES, "settled")
 VECTOR_FIELDS = ("commanded", "achieved")
 AXES3 = ("vx", "vy", "wz")
-#: figures of the run itself, measured by the sweep (seconds inside the worker, config to outputs)
-RUN_FIGURES = ("run_s",)
+#: figures of the run itself, measured by the sweep: seconds inside the worker (config to
+#: outputs) and the CPU seconds the worker process used for it
+RUN_FIGURES = ("run_s", "cpu_s")
 
 #: a record's status: pass / fail (an expectation failed) / error (the run could not be made:
 #: it raised, or `holocart run` refused it) / lost (its worker died every time it was tried)
@@ -143,7 +144,8 @@ def _cell(v: Any) -> str:
 
 def csv_row(rec: dict, axes: list[str]) -> dict[str, str]:
     figs = dict(rec.get("figures") or {})
-    figs["run_s"] = rec.get("run_s")
+    for f in RUN_FIGURES:
+        figs[f] = rec.get(f)
     row = {"run": rec["run"], "status": rec["status"], "passed": rec["status"] == "pass",
            "reason": rec.get("reason", ""), "robot": rec.get("robot"), "scenario": rec.get("scenario"),
            "seed": rec.get("seed"), "robot_file": rec.get("robot_file"), "scenario_file": rec.get("scenario_file"),
@@ -168,7 +170,7 @@ def write_csv(path: Path, axes: list[str], records: list[dict]) -> None:
 
 def figure_of(rec: dict, name: str) -> float | None:
     """The numeric figure `name` of a record (None if the run has none, e.g. it erred)."""
-    v = rec.get("run_s") if name == "run_s" else (rec.get("figures") or {}).get(name)
+    v = rec.get(name) if name in RUN_FIGURES else (rec.get("figures") or {}).get(name)
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         return None
     return float(v)

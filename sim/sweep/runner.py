@@ -57,11 +57,15 @@ def _timing(records: list[dict], workers: int, elapsed_s: float) -> dict:
         rs.sort(key=lambda r: r["mono_start"])
         gaps += [b["mono_start"] - a["mono_end"] for a, b in zip(rs, rs[1:])]
     run_total = sum(r["run_s"] for r in ran)
+    cpu = [r["cpu_s"] for r in ran if isinstance(r.get("cpu_s"), (int, float))]
     sim_wall = [r["figures"].get("wall_s") for r in ran if isinstance((r.get("figures") or {}).get("wall_s"), float)]
     return {
         "elapsed_s": elapsed_s,
         "throughput_runs_per_s": len(ran) / elapsed_s if elapsed_s > 0 else None,
         "run_s_mean": run_total / len(ran) if ran else None,
+        # the CPU a run got of its wall time: 1.0 on free cores, less when other work shares them
+        "cpu_s_mean": sum(cpu) / len(cpu) if cpu else None,
+        "cpu_share": sum(cpu) / run_total if cpu and run_total > 0 else None,
         "bench_wall_s_mean": sum(sim_wall) / len(sim_wall) if sim_wall else None,
         "overhead_per_run_ms": 1e3 * sum(gaps) / len(gaps) if gaps else None,
         "overhead_samples": len(gaps),

@@ -84,7 +84,7 @@ def run_one(task: dict) -> dict:
 
     with _RUN_LOCK:
         _setup_logging()
-        t_wall, t0 = time.time(), time.monotonic()
+        t_wall, t0, c0 = time.time(), time.monotonic(), time.process_time()
         rec = {k: task[k] for k in ("run", "robot", "robot_file", "scenario", "scenario_file", "seed", "params",
                                     "set", "dir")}
         rec.update(worker=f"{socket.gethostname()}:{os.getpid()}", started=t_wall, mono_start=t0,
@@ -131,6 +131,7 @@ def run_one(task: dict) -> dict:
                 (out / "error.txt").write_text(traceback.format_exc())
         rec["mono_end"] = time.monotonic()
         rec["run_s"] = rec["mono_end"] - t0
+        rec["cpu_s"] = time.process_time() - c0   # < run_s: the run waited for a CPU (a busy host)
         return rec
 
 
