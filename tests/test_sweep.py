@@ -95,6 +95,12 @@ def test_the_readme_shows_the_shipped_pi_friction_spec_as_it_is():
     shipped = yaml.safe_load((SWEEPS / "pi_friction.yaml").read_text())
     shown = yaml.safe_load(block)
     assert shown == {k: shipped[k] for k in shown} and set(shipped) - set(shown) <= {"description"}
+    dry = next(b for b in re.findall(r"```text\n(.*?)```", readme, flags=re.S) if "--dry-run" in b)
+    shown_lines = dry.splitlines()[1:]
+    r = _cli("sweep", "configs/sweeps/pi_friction.yaml", "--dry-run", "--limit", "1")
+    printed = r.stdout.splitlines()
+    assert printed[0].startswith(shown_lines[0]) and printed[1] == shown_lines[1]
+    assert printed[2].split()[1:] == shown_lines[2].split()[1:]     # the id hashes the files: not pinned
     for picture in re.findall(r"!\[[^]]*\]\(([^)]+)\)", readme):
         png = (ROOT / picture).read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n", picture
@@ -210,6 +216,31 @@ def test_a_bad_spec_is_one_line_naming_file_line_and_field_before_any_run(tmp_pa
     assert err.startswith(f"holocart: {spec}:{line}: {field + ': ' if field else ''}"), err
     assert reason in err, err
     assert not out.exists()                           # nothing was written, nothing ran
+
+
+def test_a_bad_robot_or_scenario_file_names_the_spec_entry_and_the_file_line(tmp_path, capsys):
+    (tmp_path / "broken.yaml").write_text("name: x\nchassis: [\n")
+    wheel = _scenario_with_wheel("nose")
+    for body, want in (("robots: [broken.yaml]\n", "spec.yaml:1: robots[0]: "),
+                       ("robots: [{configs}/kiwi3.yaml]\nscenarios: [demo, short.yaml]\n", "spec.yaml:2: scenarios[1]: ")):
+        spec = write_sweep(tmp_path, body, scenario=wheel)
+        assert main(["sweep", str(spec), "--dry-run"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith(f"holocart: {tmp_path}/{want}"), err
+    assert "broken.yaml:3: invalid YAML" in _spec_error(tmp_path, "robots: [broken.yaml]\n", capsys)
+    assert "short.yaml:5: events[0].wheel: no wheel 'nose' on kiwi3" in _spec_error(
+        tmp_path, "robots: [{configs}/kiwi3.yaml]\nscenarios: [short.yaml]\n", capsys, wheel)
+
+
+def _scenario_with_wheel(wheel: str) -> str:
+    return ("name: s\nphases:\n  - {name: a, for_s: 1.0}\nevents:\n"
+            f"  - {{at_s: 0.5, do: driver_silent, wheel: {wheel}}}\n")
+
+
+def _spec_error(folder: Path, body: str, capsys, scenario: str | None = None) -> str:
+    spec = write_sweep(folder, body, **({"scenario": scenario} if scenario else {}))
+    assert main(["sweep", str(spec), "--dry-run"]) == 2
+    return capsys.readouterr().err
 
 
 def test_bad_arguments_and_engines_are_one_line_errors_before_any_run(tmp_path, capsys):

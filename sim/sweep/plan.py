@@ -202,8 +202,19 @@ def build_plan(path: str | Path, figure: str | None = None) -> Plan:
     version = holocart_version()
     robot_files = _files(spec.robots, "robots", base, source, text, allow_demo=False)
     scenario_files = _files(spec.scenarios, "scenarios", base, source, text, allow_demo=True)
-    robots = [_read_input(p) for p in robot_files]
-    scenarios = [None if p is None else _read_input(p) for p in scenario_files]
+    def entry(field_name: str, i: int, count: int) -> str:
+        loc = (field_name, min(i, count - 1))   # (a glob may name more files than its entry)
+        return f"{where_is(loc, source, text)}: {format_loc(loc)}"
+
+    def read(p: Path, field_name: str, i: int, count: int) -> InputFile:
+        try:
+            return _read_input(p)
+        except ConfigError as exc:   # the file's own file:line: field: reason, after the spec's
+            raise ConfigError(f"{entry(field_name, i, count)}: {exc}") from None
+
+    robots = [read(p, "robots", i, len(spec.robots)) for i, p in enumerate(robot_files)]
+    scenarios = [None if p is None else read(p, "scenarios", i, len(spec.scenarios))
+                 for i, p in enumerate(scenario_files)]
     points = _points(spec)
     seeds = spec.seed_list()
     warnings: list[str] = []
@@ -226,7 +237,7 @@ def build_plan(path: str | Path, figure: str | None = None) -> Plan:
                 except ConfigError as exc:
                     loc = _blame(str(exc), spec, axis_sets)
                     if loc == ("robots",):
-                        loc = ("robots", min(ri, len(spec.robots) - 1))
+                        raise ConfigError(f"{entry('robots', ri, len(spec.robots))}: {exc}") from None
                     raise ConfigError(f"{where_is(loc, source, text)}: {format_loc(loc)}: {exc}") from None
                 configs[overrides] = cfg
             return configs[overrides]
@@ -239,13 +250,16 @@ def build_plan(path: str | Path, figure: str | None = None) -> Plan:
                 scen = demo()
             else:
                 w: list[str] = []
-                scen = load_scenario(sc.path, base_cfg, w)
+                try:
+                    scen = load_scenario(sc.shown, base_cfg, w)
+                except ConfigError as exc:
+                    raise ConfigError(f"{entry('scenarios', si, len(spec.scenarios))}: {exc}") from None
                 warnings.extend(x for x in w if x not in warnings)
             phase_names.update(p.name for p in scen.phases)
             loaded.append((sc, scen))
         for sc, scen in loaded:
             for point in points:
-                axis_sets = {p: f"{p}={_text(v)}" for p, v in point.items()}
+                axis_sets = {p: f"{p}={yaml_text(v)}" for p, v in point.items()}
                 overrides = fixed + tuple(axis_sets.values())
                 cfg = config(overrides, axis_sets)
                 for seed in seeds:
@@ -268,7 +282,3 @@ def build_plan(path: str | Path, figure: str | None = None) -> Plan:
         raise ConfigError(f"{where}: no run has a figure named {chosen!r}{hint}")
     name = spec.name or Path(path).stem
     return Plan(spec, source, text, name, list(spec.axes), runs, merged, warnings, chosen, figures, version)
-
-
-def _text(v: Any) -> str:
-    return yaml_text(v)
