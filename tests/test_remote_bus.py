@@ -30,10 +30,11 @@ from holocart.firmware.config import BusConfig, load_robot
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "configs" / "mecanum4.yaml"
 #: the nodes at 100 Hz (every frame crosses a websocket to the server and back out to each other
-#: client, in Python threads), supervision timeouts a start-up hiccup cannot trip; as the vcan test
+#: client, in Python threads), as the vcan test, with supervision timeouts (0.5 s, 0.6 s) that a
+#: busy host's scheduling hiccup cannot trip: the test needs the fault when the drivers die only
 SETS = ["controller.loop_rate_hz=100", "drivers.loop_rate_hz=100", "drivers.feedback_rate_hz=100",
         "controller.odometry_rate_hz=50", "controller.state_rate_hz=50", "plant.step_s=0.005",
-        "controller.feedback_timeout_s=0.2", "drivers.watchdog_timeout_s=0.3", "motor.encoder_cpr=512"]
+        "controller.feedback_timeout_s=0.5", "drivers.watchdog_timeout_s=0.6", "motor.encoder_cpr=512"]
 NODE_ARGS = [a for s in SETS for a in ("--set", s)] + ["--spin-us", "0", "--max-gap-ms", "20"]
 DEADLINE_S = 60.0
 
