@@ -198,6 +198,7 @@ BAD_SPECS = [
     ("robots: [{configs}/mecanum4.yaml]\nscenarios: [missing.yaml]\n", 2, "scenarios[0]", "no such file"),
     ("robots: [{configs}/mecanum4.yaml]\nfigure: worst.twist_eror\n", 2, "figure", "did you mean 'worst.twist_error'?"),
     ("robots: [{configs}/mecanum4.yaml]\nseeds: [1, 2, 1]\n", 2, "seeds[2]", "seed 1 is listed twice"),
+    ("robots: [{configs}/mecanum4.yaml]\nseeds: {{from: 4294967290, count: 10}}\n", 2, "seeds.count", "seeds go up to 2^32 - 1"),
     ("robots: [{configs}/mecanum4.yaml]\naxes:\n  a.b: [1]\n  c.d: [1]\n  e.f: [1]\nset: [a.b=2]\n", 3, "axes.a.b", "also fixed by set[0]"),
     ("robots: [{configs}/mecanum4.yaml]\naxes:\n  'plant..mu': [1]\n", 3, "axes.plant..mu", "must be a --set path"),
     ("robots: [{configs}/mecanum4.yaml]\naxes:\n" + "".join(f"  plant.p{i}: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10]\n" for i in range(6)),

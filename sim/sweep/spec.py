@@ -15,10 +15,10 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
-from holocart.firmware.config import (MAX_SET_DEPTH, Bounded, ConfigError, _FieldError, _Model, read_yaml,
-                                      validate)
+from holocart.firmware.config import (MAX_SET_DEPTH, Bounded, ConfigError, _describe, _FieldError, _Model,
+                                      read_yaml, validate)
 
 #: a sweep expands to at most this many runs (a grid of many long axes is refused, not expanded)
 MAX_RUNS = 100_000
@@ -178,6 +178,13 @@ class SeedRange(_Model):
     from_: Seed = Field(default=0, alias="from")
     count: Bounded(ge=1, le=MAX_RUNS, kind=int)
 
+    @model_validator(mode="after")
+    def _in_range(self) -> "SeedRange":
+        if self.from_ + self.count - 1 > 2**32 - 1:
+            raise _FieldError(("count",), f"seeds go up to 2^32 - 1: from {self.from_} leaves room for "
+                                          f"{2**32 - self.from_}, got {self.count}")
+        return self
+
 
 class SweepSpec(_Model):
     """A whole sweep: what to run (robots x scenarios x axis points x seeds) and what to plot."""
@@ -195,10 +202,23 @@ class SweepSpec(_Model):
     duration_s: Bounded(gt=0.0, le=100_000.0) | None = None
     figure: Annotated[str, Field(min_length=1)] = DEFAULT_FIGURE
 
-    @field_validator("seeds", mode="before")
+    @field_validator("seeds", mode="wrap")
     @classmethod
-    def _one_seed(cls, v: Any) -> Any:
-        return [v] if isinstance(v, int) and not isinstance(v, bool) else v
+    def _seed_forms(cls, v: Any, handler) -> Any:
+        """One seed, a list, or {from, count}; a mapping is a SeedRange, so that its errors name
+        its own fields (a union would report the list form's "must be a list")."""
+        if isinstance(v, int) and not isinstance(v, bool):
+            v = [v]
+        if not isinstance(v, dict):
+            return handler(v)
+        try:
+            return SeedRange.model_validate(v)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            cause = err.get("ctx", {}).get("error")
+            if isinstance(cause, _FieldError):
+                raise _FieldError(tuple(err["loc"]) + tuple(cause.loc), str(cause)) from None
+            raise _FieldError(tuple(err["loc"]), _describe(SeedRange, err)) from None
 
     @field_validator("seeds")
     @classmethod
