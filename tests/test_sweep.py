@@ -339,6 +339,45 @@ def test_forty_runs_on_dask_local_on_local_and_alone_give_the_same_summaries(tmp
     assert all(isinstance(a[k], float) for k in ("wall_s", "real_time_factor"))
 
 
+def test_a_sweep_on_a_running_dask_scheduler_with_workers_of_its_own(tmp_path, capsys):
+    """`dask scheduler` and `dask worker` as a user starts them on other hosts (here: loopback),
+    and `--engine dask://HOST:PORT`: the same results as the local pool."""
+    import time
+
+    dask = Path(sys.executable).with_name("dask")
+    info = tmp_path / "scheduler.json"
+    local = ["--host", "127.0.0.1", "--no-dashboard", "--dashboard-address", "127.0.0.1:0"]
+    procs = [subprocess.Popen([str(dask), "scheduler", "--port", "0", "--scheduler-file", str(info), *local],
+                              stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        deadline = time.monotonic() + 120
+        while not (info.exists() and info.read_text().strip().endswith("}")):
+            assert procs[0].poll() is None and time.monotonic() < deadline, "the Dask scheduler did not start"
+            time.sleep(0.1)
+        address = json.loads(info.read_text())["address"]
+        procs.append(subprocess.Popen([str(dask), "worker", "--scheduler-file", str(info), "--nworkers", "2",
+                                       "--nthreads", "1", *local], stdin=subprocess.DEVNULL,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        spec = write_sweep(tmp_path, EIGHT)
+        engine = address.replace("tcp://", "dask://")
+        assert main(["sweep", str(spec), "--engine", engine, "--out", str(tmp_path / "d"), "--no-plot"]) == 0
+        assert main(["sweep", str(spec), "--engine", "local:2", "--out", str(tmp_path / "l"), "--no-plot"]) == 0
+        capsys.readouterr()
+        s = json.loads((tmp_path / "d" / "summary.json").read_text())
+        assert s["engine"] == f"dask {address}" and s["recorded"] == s["passed"] == 8
+        for run in build_plan(spec).runs:
+            assert _comparable(tmp_path / "d" / "runs" / run.id) == _comparable(tmp_path / "l" / "runs" / run.id)
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=30)
+
+
 def test_results_csv_has_a_row_per_run_with_parameters_verdict_and_every_phase_figure(tmp_path, capsys):
     spec = write_sweep(tmp_path, FORTY)
     out = tmp_path / "out"
