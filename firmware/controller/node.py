@@ -36,19 +36,24 @@ Tick stages (each timed with perf_counter_ns into `stage_stats()`):
 from __future__ import annotations
 
 import logging
-import math
 import time
 
 import can
 
 from holocart.firmware.config import RobotConfig
 from holocart.firmware.controller.feedback import DriverFeedback
-from holocart.firmware.controller.lifecycle import (TRANSITIONS, ControllerEvent, ControllerFault,
-                                                    ControllerState, DriverCommand)
+from holocart.firmware.controller.lifecycle import (
+    TRANSITIONS,
+    ControllerEvent,
+    ControllerFault,
+    ControllerState,
+    DriverCommand,
+)
 from holocart.firmware.controller.limiter import TwistLimiter
 from holocart.firmware.controller.odometry import Odometry
 from holocart.firmware.controller.supervision import Supervision
 from holocart.firmware.model.dynamics import Dynamics, inertial_accel
+from holocart.firmware.profiles import DriverClient, HostWire, driver_client, host_wire
 from holocart.firmware.runtime.node import Node
 
 log = logging.getLogger(__name__)
@@ -134,10 +139,10 @@ class MotionController(Node):
     INACTIVE, ACTIVE, FAULT = _INACTIVE, _ACTIVE, _FAULT
     state_names = {s.value: s.name for s in ControllerState}
     #: {fault name: flag}
-    fault_masks = {f.name.lower(): int(f) for f in ControllerFault}
+    fault_masks = {str(f.name).lower(): int(f) for f in ControllerFault}
 
-    def __init__(self, cfg: RobotConfig, bus: can.BusABC, name: str = "controller", host=None, client=None):
-        from holocart.firmware.profiles import driver_client, host_wire
+    def __init__(self, cfg: RobotConfig, bus: can.BusABC, name: str = "controller",
+                 host: type[HostWire] | None = None, client: type[DriverClient] | None = None):
 
         host_cls = host if host is not None else host_wire(cfg)
         client_cls = client if client is not None else driver_client(cfg)
@@ -287,7 +292,8 @@ class MotionController(Node):
             return
         if tr.to == _ACTIVE and s != _ACTIVE:           # activation
             self._state = _ACTIVE
-            t_active = min(self._tw_time, now) if event == ControllerEvent.TWIST else now
+            t_tw = self._tw_time
+            t_active = min(t_tw, now) if event == ControllerEvent.TWIST and t_tw is not None else now
             self.supervision.activated(t_active)
             self._zero_outputs()
             self._drv_tx.extend(tr.drivers)

@@ -63,13 +63,17 @@ import can
 
 from holocart.firmware.config import RobotConfig
 from holocart.firmware.driver.estimator import SpeedEstimator
-from holocart.firmware.driver.lifecycle import (HARDWARE, LATCHED, DriverError, DriverEvent, DriverState,
-                                                next_state)
-from holocart.firmware.driver.monitors import (CURRENT_SHORTFALL_FRACTION, DRIVEN_HARD_FRACTION,
-                                               OVERCURRENT_FRACTION, FaultMonitors)
+from holocart.firmware.driver.lifecycle import HARDWARE, LATCHED, DriverError, DriverEvent, DriverState, next_state
+from holocart.firmware.driver.monitors import (
+    CURRENT_SHORTFALL_FRACTION,
+    DRIVEN_HARD_FRACTION,
+    OVERCURRENT_FRACTION,
+    FaultMonitors,
+)
 from holocart.firmware.driver.stop_ramp import STOP_HOLD_MAX_S, STOP_SETTLE_S, StopRamp
 from holocart.firmware.driver.velocity_pi import INTEGRATOR_BLEED_S, VelocityPI
 from holocart.firmware.driver.watchdog import Watchdog
+from holocart.firmware.profiles import DriverWire, driver_wire
 from holocart.firmware.runtime.node import Node
 from holocart.firmware.runtime.port import MotorPort
 
@@ -122,14 +126,14 @@ class MotorDriver(Node):
     DISABLED, ENABLED, FAULT = _DISABLED, _ENABLED, _FAULT
     state_names = {s.value: s.name for s in DriverState}
     #: {error name: flag}
-    error_bits = {e.name.lower(): int(e) for e in DriverError}
+    error_bits = {str(e.name).lower(): int(e) for e in DriverError}
     #: flags that latch FAULT (all but the watchdog)
     latched_mask = int(LATCHED)
 
-    def __init__(self, cfg: RobotConfig, slot: int, bus: can.BusABC, port: MotorPort, wire=None):
+    def __init__(self, cfg: RobotConfig, slot: int, bus: can.BusABC, port: MotorPort,
+                 wire: type[DriverWire] | None = None):
         if not 0 <= slot < len(cfg.wheels):
             raise ValueError(f"wheel slot {slot} out of range: the robot has {len(cfg.wheels)} wheels")
-        from holocart.firmware.profiles import driver_wire
 
         wheel = cfg.wheels[slot]
         motor = cfg.wheel_motor(slot)
@@ -328,8 +332,8 @@ class MotorDriver(Node):
         if new:
             for e in DriverError:
                 if new & e:
-                    self.fault_log.append((now, e.name.lower()))
-                    log.warning("%s: FAULT %s at t=%.6f", self.name, e.name.lower(), now)
+                    self.fault_log.append((now, str(e.name).lower()))
+                    log.warning("%s: FAULT %s at t=%.6f", self.name, str(e.name).lower(), now)
 
     def _overrun(self, dc: int, dt: float, now: float) -> int:
         """A tick gap the counter cannot bridge: re-synchronise (the estimator's best guess) and

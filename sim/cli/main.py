@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.metadata
 import logging
 import os
 import sys
+from typing import NoReturn
 
 import can
 
-from holocart.bus.factory import BusError
-from holocart.firmware.config import ConfigError
+from holocart.firmware.errors import HolocartError
 
 # subcommand -> ("module" or "module:object", help). The target has add_arguments(parser) and
 # run(args) -> exit code.
@@ -24,14 +25,23 @@ COMMANDS = {
     "twist": ("holocart.sim.cli.nodes:twist", "send a twist stream (VX VY WZ) to a running controller"),
     "estop": ("holocart.sim.cli.nodes:estop", "send the emergency stop frame"),
     "reset": ("holocart.sim.cli.nodes:reset", "clear a latched controller FAULT"),
+    "sweep": ("holocart.sim.cli.sweep", "many lockstep runs over robots, scenarios, seeds and --set axes, "
+                                        "on a process pool or a Dask cluster"),
     "perf": ("holocart.sim.cli.perf", "measure lockstep speed, codec and plant cost, real-time loop timing"),
 }
+
+
+def _version() -> str:
+    try:
+        return importlib.metadata.version("holocart")
+    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - run from a bare checkout
+        return "unknown (not installed)"
 
 
 class _Parser(argparse.ArgumentParser):
     """argparse with the project's exit code for bad usage (2) and a one-line message."""
 
-    def error(self, message: str) -> None:  # pragma: no cover - argparse calls sys.exit itself
+    def error(self, message: str) -> NoReturn:  # pragma: no cover - argparse calls sys.exit itself
         self.exit(2, f"holocart: error: {message}\n")
 
 
@@ -49,6 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="holocart", description=DESCRIPTION, epilog=EPILOG,
                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    parser.add_argument("--version", action="version", version=f"holocart {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, (target, help_text) in COMMANDS.items():
         module, _, attr = target.partition(":")
@@ -89,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # `holocart dbc | head`: the reader has all it wanted (before OSError)
         _silence_stdout()
         return 0
-    except (ConfigError, BusError) as exc:
+    except HolocartError as exc:   # bad input of any kind: one line, exit 2
         print(f"holocart: {exc}", file=sys.stderr)
         return 2
     except (can.CanError, OSError) as exc:  # an interface that cannot be opened or used
