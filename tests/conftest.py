@@ -8,8 +8,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from rigs import DriverRig, close_buses
-from vcan_rig import VcanRig
+from rigs import DriverRig, RemoteRig, VcanRig, close_buses
 
 # --------------------------------------------------------------------------
 # python-can's own configuration (CAN_INTERFACE / CAN_CHANNEL / CAN_BITRATE /
@@ -104,8 +103,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(pytest.mark.vcan)
 
 # --------------------------------------------------------------------------
-# The rigs (tests/rigs.py: in-process nodes under a simulated clock;
-# tests/vcan_rig.py: the nodes as processes on vcan0).
+# The rigs (tests/rigs.py: in-process nodes under a simulated clock, and the
+# nodes as processes on vcan0 or through a python-can-remote server).
 
 
 @pytest.fixture(autouse=True)
@@ -129,8 +128,19 @@ def rig(make_rig) -> DriverRig:
 
 @pytest.fixture
 def vcan_rig(vcan_channel: str, tmp_path) -> Iterator[VcanRig]:
-    """candump and the node processes on vcan0 (vcan_rig.VcanRig); whatever still runs is stopped after."""
+    """candump and the node processes on vcan0 (rigs.VcanRig); whatever still runs is stopped after."""
     r = VcanRig(vcan_channel, tmp_path)
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+@pytest.fixture
+def remote_rig(tmp_path) -> Iterator[RemoteRig]:
+    """A python-can-remote server on 127.0.0.1 and the node processes as its clients
+    (rigs.RemoteRig); whatever still runs is stopped after."""
+    r = RemoteRig(tmp_path)
     try:
         yield r
     finally:

@@ -1,25 +1,48 @@
-"""The in-process rigs the node tests share: a node (or the whole firmware) on a bus under a clock.
+"""The rigs the node tests share: the nodes (or the whole firmware) on a bus, in process under a
+simulated clock or as `holocart` processes on a real bus.
 
+In process (exact timings, a SimClock and the real Scheduler):
 - `ControllerRig`: the motion controller, `FakeDrivers` for every wheel and a host, on one
-  RecordingBus under a SimClock and the real Scheduler (exact timings).
+  RecordingBus.
 - `DriverRig`: one motor driver on a RecordingBus with a FirstOrderMotor behind its port, stepped
   by hand at drivers.loop_rate_hz as the scheduler would.
 - `LockstepRobot`: the controller and one MotorDriver per wheel on one lockstep (or `virtual`) bus,
   first-order motors as the plant.
-- config helpers (`with_controller`, `with_drivers`, `with_setpoints`) on the reference robot `CFG`.
+- config helpers (`with_controller`, `with_drivers`, `with_setpoints`) on the reference robot `CFG`,
+  and the DBC names the tests read frames with (`PROTO`, `ST`, `FAULT_BIT`, ...).
 
-Every RecordingBus a rig opens comes from `recording_bus()`; `close_buses()` shuts them down
-(tests/conftest.py does after every test). The fixtures `make_rig` and `rig` (driver rigs) are in
-tests/conftest.py; the SocketCAN process rig is tests/vcan_rig.py.
+As processes (the `holocart drivers` / `holocart controller` commands, unchanged):
+- `NodeProcesses`: spawns them with their logs in the test's folder, stops them by signal, fails
+  the test when one dies unasked, runs host tools (`cli("twist", ...)`), closes what still runs.
+- `VcanRig`: those on a SocketCAN channel, read back from `candump -L` (`Capture`, with the
+  kernel timestamps); `RemoteRig`: those through a python-can-remote server on 127.0.0.1, read
+  back by a python-can client of the test. Both robots are `PROC_CFG`: the reference robot with
+  the `PROC_OVERRIDES` for a slow shared machine (User-Mode Linux; websockets through Python
+  threads), which every node process gets as `PROC_NODE_ARGS`. No fixed sleeps: every wait polls
+  what was read against a deadline.
+
+Every RecordingBus an in-process rig opens comes from `recording_bus()`; `close_buses()` shuts them
+down (tests/conftest.py does after every test). The fixtures are in tests/conftest.py: `make_rig`
+and `rig` (driver rigs), `vcan_rig` (a VcanRig on vcan0), `remote_rig` (a RemoteRig).
 """
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import math
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import can
+import pytest
+from fakes import FirstOrderMotor, RecordingBus
+from vcan_tools import CANDUMP_LINE, can_utils
 
 from holocart.bus.codec import protocol
 from holocart.firmware.config import load_robot
@@ -28,19 +51,39 @@ from holocart.firmware.driver.node import MotorDriver
 from holocart.firmware.model.kinematics import integrate_pose
 from holocart.firmware.runtime.clock import SimClock
 from holocart.firmware.runtime.scheduler import Scheduler
-from fakes import FirstOrderMotor, RecordingBus
 
-__all__ = ["PROTO", "ROOT", "CONFIGS", "CFG", "D", "DT", "BROADCAST", "with_controller", "with_drivers",
-           "with_setpoints", "recording_bus", "close_buses", "FakeDrivers", "ControllerRig", "packed_codec",
-           "DriverRig", "LockstepRobot"]
+__all__ = ["PROTO", "ROOT", "CONFIGS", "CONFIG", "CFG", "D", "DT", "BROADCAST", "FEEDBACK", "ST", "ST_STATE",
+           "FAULT_BIT", "FB_STATE", "DRV_ERR", "SETPOINT_FRAMES",
+           "with_controller", "with_drivers", "with_setpoints", "recording_bus", "close_buses",
+           "FakeDrivers", "ControllerRig", "packed_codec", "DriverRig", "LockstepRobot",
+           "UML_OVERRIDES", "UML_CFG", "UML_NODE_ARGS", "UML_REPORT_TICKS", "REMOTE_OVERRIDES", "REMOTE_CFG",
+           "node_args", "holocart_cmd", "NodeProcesses", "Capture", "VcanRig", "first_state", "last_frame_time",
+           "controller_ticks", "RemoteRig"]
 
 PROTO = protocol()
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
-CFG = load_robot(CONFIGS / "mecanum4.yaml")   # slot 0: node 1; slot 1: node 2, inverted
+CONFIG = CONFIGS / "mecanum4.yaml"   # the reference robot
+CFG = load_robot(CONFIG)             # slot 0: node 1; slot 1: node 2, inverted
 D = CFG.drivers
 DT = 1.0 / D.loop_rate_hz
-BROADCAST = 0   # DriverCommand node value for "all drivers" (DBC comment of DriverCommand)
+#: DriverCommand.node value addressing every driver (VAL_ table of DriverCommand.node)
+BROADCAST = PROTO.names("DriverCommand", "node")["ALL"]
+
+# ---------------------------------------------------------------------- DBC names the tests read
+#: DriverFeedback frame names of the reference robot's wheels, in slot order
+FEEDBACK = [PROTO.node("DriverFeedback", w.node_id).name for w in CFG.wheels]
+ST = PROTO["ControllerState"]
+ST_STATE = {name: v for v, name in PROTO.choices(ST.name, "state").items()}
+FAULT_BIT = PROTO.flags(ST.name, "fault")
+FB_STATE = {name: v for v, name in PROTO.choices(FEEDBACK[0], "state").items()}
+DRV_ERR = PROTO.flags(FEEDBACK[0], "error")
+#: the packed setpoint frames the reference robot's controller sends, and the wheel slots in each
+SETPOINT_FRAMES = {
+    c.name: sorted(int(s.rpartition("_")[2]) for s in c.signal_names if s.startswith("speed_"))
+    for c in PROTO.kind("WheelSetpoints")
+    if any(int(s.rpartition("_")[2]) < len(CFG.wheels) for s in c.signal_names if s.startswith("speed_"))
+}
 
 
 # ================================================================================= config helpers
@@ -400,3 +443,339 @@ class LockstepRobot:
 
     def run(self, dt):
         self.sched.run_for(dt)
+
+
+# ================================================================================ the nodes as processes
+#: config overrides for the node processes on a slow shared machine (User-Mode Linux: ~270 us per
+#: python-can frame syscall, one CPU for every process): 100 Hz loops with plain sleeps
+#: (``--spin-us 0``), a plant step to match, and supervision timeouts that a scheduling hiccup of a
+#: starting process cannot trip (the feedback-timeout test checks the FAULT against the value)
+UML_OVERRIDES = {
+    "controller.loop_rate_hz": 100,
+    "drivers.loop_rate_hz": 100,
+    "drivers.feedback_rate_hz": 100,
+    "controller.odometry_rate_hz": 50,
+    "controller.state_rate_hz": 50,
+    "plant.step_s": 0.005,
+    "controller.feedback_timeout_s": 0.2,
+    "drivers.watchdog_timeout_s": 0.3,
+    # a coarser encoder: a driver's 16-bit counter then bridges the 50-200 ms stalls a loaded UML
+    # makes (drivers.py loop overrun: at 4096 counts per motor turn only 54 ms can be unwrapped)
+    "motor.encoder_cpr": 512,
+}
+#: the same through a python-can-remote server (every frame crosses a websocket to the server and
+#: back out to each other client, in Python threads) on a busy host: the supervision timeouts
+#: (0.5 s, 0.6 s) longer still, since that test needs the fault when the drivers die only
+REMOTE_OVERRIDES = {**UML_OVERRIDES, "controller.feedback_timeout_s": 0.5, "drivers.watchdog_timeout_s": 0.6}
+
+
+def node_args(overrides: dict) -> list[str]:
+    """The arguments every node process gets: the `--set` overrides, plain sleeps, and a pause over
+    host stalls longer than 2 loop periods (`--max-gap-ms`; the drivers' default): a loaded host
+    stalls every process at once, and a world that runs its physics through the stall on stale
+    currents (or a controller that sees its feedback stop) is the host's doing."""
+    return [a for k, v in overrides.items() for a in ("--set", f"{k}={v}")] + ["--spin-us", "0", "--max-gap-ms", "20"]
+
+
+UML_CFG = load_robot(CONFIG, [f"{k}={v}" for k, v in UML_OVERRIDES.items()])
+UML_NODE_ARGS = node_args(UML_OVERRIDES)
+REMOTE_CFG = load_robot(CONFIG, [f"{k}={v}" for k, v in REMOTE_OVERRIDES.items()])
+#: how many controller ticks (counted on the wire, see controller_ticks) may pass from the tick
+#: that detects a fault to the ControllerState frame that shows it, on UML_CFG: one state period
+#: in ticks, plus one for the order of the frames within a tick
+UML_REPORT_TICKS = round(UML_CFG.controller.loop_rate_hz / UML_CFG.controller.state_rate_hz) + 1
+
+DEADLINE_S = 30.0           # any single wait (node start-up inside UML takes a few seconds)
+POLL_S = 0.05               # polling interval of the waits
+
+
+def holocart_cmd() -> list[str]:
+    """The `holocart` console script next to this interpreter (or on PATH), else `python -m` its module."""
+    here = Path(sys.executable).with_name("holocart")
+    if here.exists():
+        return [str(here)]
+    found = shutil.which("holocart")
+    return [found] if found else [sys.executable, "-m", "holocart.sim.cli.main"]
+
+
+def poll_until(what: str, read: Callable[[], None], pred: Callable[[], object], alive: Callable[[], None],
+               timeout: float, count: Callable[[], int], pause_s: float = POLL_S):
+    """read(), then pred(), until pred() is truthy; return its value. Fails the test (one line) when
+    a process died (alive()) or after `timeout` s. pause_s: between two reads (0 for a read that
+    itself waits for frames)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        read()
+        got = pred()
+        if got:
+            return got
+        alive()
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout} s waiting for {what} ({count()} frames read)", pytrace=False)
+        if pause_s:
+            time.sleep(pause_s)
+
+
+class NodeProcesses:
+    """Node processes and host tools of one test, each with its log in `tmp`; `close()` ends
+    whatever still runs. A process that exits without `stop()` fails the test at the next wait."""
+
+    #: the robot config overrides every node process gets
+    overrides: dict = UML_OVERRIDES
+
+    def __init__(self, tmp: Path):
+        self.tmp = tmp
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, Path] = {}
+        self.stopped: set[str] = set()   # processes the test ended on purpose
+
+    def spawn(self, name: str, argv: list[str], stdout: Path | int | None = None) -> subprocess.Popen:
+        """Start `argv` as `name`: stdout and stderr to its log, or stdout to a file (`Path`) or a
+        pipe (subprocess.PIPE) and stderr to the log."""
+        log = self.tmp / f"{name}.log"
+        self.logs[name] = log
+        with open(log, "ab") as err:
+            if isinstance(stdout, Path):
+                with open(stdout, "wb") as out:
+                    p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=err, cwd=ROOT)
+            elif stdout is None:
+                p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=err, stderr=subprocess.STDOUT, cwd=ROOT)
+            else:
+                p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=stdout, stderr=err, cwd=ROOT)
+        self.procs[name] = p
+        return p
+
+    def spawn_nodes(self, bus: str, drivers: bool = True, controller_sets: tuple[str, ...] = ()) -> None:
+        """`holocart drivers` (unless drivers=False) and `holocart controller` on `bus`.
+        controller_sets: more `--set` overrides for the controller alone."""
+        args = node_args(self.overrides)
+        if drivers:
+            self.spawn("drivers", holocart_cmd() + ["drivers", str(CONFIG), "--bus", bus] + args)
+        extra = [a for s in controller_sets for a in ("--set", s)]
+        self.spawn("controller", holocart_cmd() + ["controller", str(CONFIG), "--bus", bus] + args + extra)
+
+    def output(self, name: str) -> str:
+        try:
+            return self.logs[name].read_text(errors="replace")
+        except (KeyError, OSError):
+            return ""
+
+    def check_alive(self) -> None:
+        for name, p in self.procs.items():
+            if p.poll() is not None and name not in self.stopped:
+                pytest.fail(f"{name} exited with {p.returncode}:\n{self.output(name)[-3000:]}", pytrace=False)
+
+    def cli(self, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+        """Run `holocart ARGS` to its end; it must succeed without a traceback."""
+        r = subprocess.run(holocart_cmd() + list(args), stdin=subprocess.DEVNULL, capture_output=True,
+                           text=True, timeout=timeout, cwd=ROOT)
+        assert r.returncode == 0, f"holocart {' '.join(args)} -> {r.returncode}:\n{r.stdout}\n{r.stderr}"
+        assert "Traceback" not in r.stderr, r.stderr
+        return r
+
+    def stop(self, name: str, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
+        """Signal one process and wait for it; returns its exit code."""
+        p = self.procs[name]
+        self.stopped.add(name)
+        if p.poll() is None:
+            p.send_signal(sig)
+            try:
+                p.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+                pytest.fail(f"{name} did not stop within {timeout} s of signal {sig}", pytrace=False)
+        return p.returncode
+
+    def close(self) -> None:
+        """End every process that still runs (SIGINT for candump, which flushes on it; SIGTERM else)."""
+        for name, p in self.procs.items():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT if name == "candump" else signal.SIGTERM)
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+            if p.stdout is not None:
+                p.stdout.close()
+
+
+# --------------------------------------------------------------------------- on SocketCAN (vcan0)
+class Capture:
+    """`candump -L` output (a file, read incrementally): frames as (kernel timestamp, id, data)."""
+
+    def __init__(self, path: Path, alive: Callable[[], None]):
+        self.path = path
+        self.alive = alive          # raises (pytest.fail) if a process of the rig died
+        self.count = 0
+        self.by_id: dict[int, tuple[list[float], list[bytes]]] = {}   # id -> (timestamps, data)
+        self.bad_lines: list[str] = []
+        self._f = None
+        self._buf = b""
+
+    def update(self) -> None:
+        if self._f is None:
+            if not self.path.exists():
+                return
+            self._f = open(self.path, "rb")
+        chunk = self._f.read()
+        if not chunk:
+            return
+        lines = (self._buf + chunk).split(b"\n")
+        self._buf = lines.pop()
+        for raw in lines:
+            line = raw.decode(errors="replace")
+            m = CANDUMP_LINE.match(line)
+            if m is None:
+                if line.strip():
+                    self.bad_lines.append(line)
+                continue
+            ts, data = self.by_id.setdefault(int(m.group(3), 16), ([], []))
+            ts.append(float(m.group(1)))
+            data.append(bytes.fromhex(m.group(4)))
+            self.count += 1
+
+    def close(self) -> None:
+        if self._f is not None:
+            self.update()
+            self._f.close()
+            self._f = None
+
+    def decoded(self, name: str, after: float = -1.0, before: float = math.inf) -> list[tuple[float, dict]]:
+        """(timestamp, {signal: value}) of every `name` frame with after < timestamp < before."""
+        c = PROTO[name]
+        ts, data = self.by_id.get(c.frame_id, ((), ()))
+        out = []
+        for i in range(bisect.bisect_right(ts, after), bisect.bisect_left(ts, before)):
+            assert len(data[i]) == c.length, f"{name} frame with {len(data[i])} bytes at {ts[i]}"
+            out.append((ts[i], c.decode(data[i])))
+        return out
+
+    def wait_for(self, what: str, pred: Callable[[], object], timeout: float = DEADLINE_S):
+        """Poll the capture until pred() is truthy; return its value; fail after timeout."""
+        return poll_until(what, self.update, pred, self.alive, timeout, lambda: self.count)
+
+
+def first_state(cap: Capture, after: float, pred: Callable[[dict], bool]):
+    """First ControllerState frame after `after` that satisfies pred, or None."""
+    return next(((t, v) for t, v in cap.decoded(ST.name, after=after) if pred(v)), None)
+
+
+def last_frame_time(cap: Capture, name: str) -> float | None:
+    got = cap.decoded(name)
+    return got[-1][0] if got else None
+
+
+def controller_ticks(cap: Capture, t0: float, t1: float) -> int:
+    """Controller ticks in (t0, t1), counted on the wire: every tick sends one frame of each
+    setpoint group. A late or stalled controller skips slots and sends fewer, so a bound on this
+    count is a bound on the controller's own ticks, not on this machine's speed."""
+    return len(cap.decoded(next(iter(SETPOINT_FRAMES)), t0, t1))
+
+
+class VcanRig(NodeProcesses):
+    """candump, the node processes (UML_CFG) and the host tools on one SocketCAN channel; the
+    capture is `cap`."""
+
+    overrides = UML_OVERRIDES
+
+    def __init__(self, channel: str, tmp: Path):
+        super().__init__(tmp)
+        self.channel = channel
+        self.bus = f"socketcan:{channel}"
+        self.cap = Capture(tmp / "capture.log", self.check_alive)
+
+    def start(self, drivers: bool = True, controller_sets: tuple[str, ...] = ()) -> None:
+        """candump, then the nodes; returns once the capture shows each node's periodic frames.
+        controller_sets: more `--set` overrides for the controller alone."""
+        self.spawn("candump", [can_utils("candump"), "-L", self.channel], stdout=self.cap.path)
+        self.spawn_nodes(self.bus, drivers, controller_sets)
+        need = [ST.name, *SETPOINT_FRAMES] + (FEEDBACK if drivers else [])
+        ids = {PROTO[n].frame_id for n in need}
+        self.cap.wait_for(f"the nodes' frames {need}", lambda: ids <= self.cap.by_id.keys())
+
+    def stop_capture(self) -> None:
+        if "candump" in self.procs:
+            rc = self.stop("candump", signal.SIGINT)  # candump flushes its output on SIGINT
+            assert rc == 0, f"candump exited with {rc}: {self.output('candump')}"
+        self.cap.close()
+        assert not self.cap.bad_lines, f"unparsed candump lines: {self.cap.bad_lines[:5]}"
+
+    def close(self) -> None:
+        super().close()
+        self.cap.close()
+
+
+# ------------------------------------------------------------------ through python-can-remote
+#: a python-can-remote server on 127.0.0.1 (a free port, which it prints once it listens) in front
+#: of a python-can virtual bus
+REMOTE_SERVER = """\
+from can_remote import RemoteServer
+server = RemoteServer("127.0.0.1", 0, interface="virtual", channel="holocart-remote", ignore_config=True)
+print(server.server_port, flush=True)
+server.serve_forever()
+"""
+
+
+class RemoteRig(NodeProcesses):
+    """A python-can-remote server standing for the machine that owns the bus, the node processes
+    (REMOTE_CFG) as its clients, and this test's own client reading OdomPose and ControllerState."""
+
+    overrides = REMOTE_OVERRIDES
+    deadline_s = 60.0
+
+    def __init__(self, tmp: Path):
+        super().__init__(tmp)
+        self.url = ""
+        self.bus = ""
+        self.client: can.BusABC | None = None
+        self.odom: list[dict] = []
+        self.states: list[dict] = []
+        self.seen: set[int] = set()
+        self.count = 0
+
+    def start_server(self) -> str:
+        """The server; returns its ws://127.0.0.1:PORT/ url (also in .url, and .bus as a --bus spec)."""
+        p = self.spawn("server", [sys.executable, "-c", REMOTE_SERVER], stdout=subprocess.PIPE)
+        line = p.stdout.readline().decode().strip()     # the server says its port once it listens
+        assert line.isdigit(), f"server did not start: {line!r} {self.output('server')}"
+        self.url = f"ws://127.0.0.1:{int(line)}/"
+        self.bus = f"remote:{self.url}"
+        return self.url
+
+    def start(self) -> None:
+        """The server, the nodes, then this test's client; returns once the client has read
+        ControllerState and every driver's feedback."""
+        self.start_server()
+        self.spawn_nodes(self.bus)
+        self.client = can.Bus(interface="remote", channel=self.url, ignore_config=True)
+        fb = {PROTO[n].frame_id for n in FEEDBACK}
+        self.wait_for("ControllerState and every driver's feedback", lambda: ST.frame_id in self.seen and fb <= self.seen)
+
+    def pump(self, budget_s: float = 0.05) -> None:
+        """Read what the bus carries, for at most `budget_s` (frames never stop coming)."""
+        odom = PROTO["OdomPose"]
+        end = time.monotonic() + budget_s
+        while time.monotonic() < end:
+            msg = self.client.recv(0.02)
+            if msg is None:
+                return
+            self.count += 1
+            self.seen.add(msg.arbitration_id)
+            if msg.arbitration_id == odom.frame_id:
+                self.odom.append(odom.decode(bytes(msg.data)))
+            elif msg.arbitration_id == ST.frame_id:
+                self.states.append(ST.decode(bytes(msg.data)))
+
+    def wait_for(self, what: str, pred: Callable[[], object], timeout: float | None = None):
+        """Read the bus until pred() is truthy; return its value; fail after timeout."""
+        return poll_until(what, self.pump, pred, self.check_alive, timeout or self.deadline_s, lambda: self.count,
+                          pause_s=0.0)
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.shutdown()
+            self.client = None
+        super().close()

@@ -3,16 +3,18 @@ and the motion controller follows its table for any sequence of what can happen 
 
 1. The docstrings of holocart.firmware.driver.lifecycle and holocart.firmware.controller.lifecycle
    are parsed as text tables (columns split on two or more spaces) and compared with TRANSITIONS
-   row by row: the "to" state, the controller's "drivers told" column and its "refused" notes. A
-   row added, dropped, changed or moved in one and not the other fails.
+   row by row: the "to" state, the controller's "drivers told" column (in order) and its
+   "refused" notes. A row added, dropped, changed or moved in one and not the other fails; edited
+   copies of each docstring and table show that the comparison names every such edit.
 2. A hypothesis RuleBasedStateMachine drives the controller (tests/rigs.py's ControllerRig) with
    ENABLE / DISABLE / RESET (alone and RESET + ENABLE in one poll), e-stops (alone and right
-   after a command in the same poll), id clashes, twists, drivers that fall silent or report
-   FAULT, and waits; once without and once with `controller.auto_enable`. The model is
-   TRANSITIONS itself plus what supervision must conclude; after every rule the controller's
-   state, fault flags, refused and overridden command counts, outputs and the DriverCommand
-   frames it sent must be the model's (and in waits, the ControllerState frames on the wire and
-   `drivers_ok`).
+   after a command in the same poll), any mix of commands, e-stops and twists in one poll (an
+   e-stop wins over everything received before it; too many pending commands are dropped), id
+   clashes, twists, drivers that fall silent or report FAULT, and waits; once without and once
+   with `controller.auto_enable`. The model is TRANSITIONS itself plus what supervision must
+   conclude; after every rule the controller's state, fault flags, refused, overridden and
+   dropped command counts, outputs and the DriverCommand frames it sent must be the model's (and
+   in waits, the ControllerState frames on the wire and `drivers_ok`).
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ from holocart.firmware.controller.lifecycle import (ControllerEvent, ControllerF
                                                     Transition)
 from holocart.firmware.driver import lifecycle as driver_lifecycle
 from holocart.firmware.driver.lifecycle import DriverEvent, DriverState
-from rigs import CFG, PROTO, ControllerRig, close_buses, with_controller
+from holocart.firmware.controller.node import MAX_PENDING_COMMANDS
+from rigs import BROADCAST, CFG, FB_STATE, PROTO, ControllerRig, close_buses, with_controller
 
 # ================================================================================ 1. docstring tables
 DRIVER_COLUMNS = ["state", "event", "to", "effect"]
@@ -60,14 +63,16 @@ def member(enum, name: str, row: list[str]):
     return enum[name]
 
 
-def driver_doc_rows() -> list[tuple[tuple[DriverState, DriverEvent], DriverState]]:
+def driver_doc_rows(doc: str | None = None) -> list[tuple[tuple[DriverState, DriverEvent], DriverState]]:
+    """The driver docstring's table (or `doc`'s) as (state, event) -> state rows."""
     return [((member(DriverState, r[0], r), member(DriverEvent, r[1], r)), member(DriverState, r[2], r))
-            for r in doc_table(driver_lifecycle.__doc__, DRIVER_COLUMNS)]
+            for r in doc_table(doc or driver_lifecycle.__doc__, DRIVER_COLUMNS)]
 
 
-def controller_doc_rows() -> list[tuple[tuple[ControllerState, ControllerEvent], Transition]]:
+def controller_doc_rows(doc: str | None = None) -> list[tuple[tuple[ControllerState, ControllerEvent], Transition]]:
+    """The controller docstring's table (or `doc`'s) as (state, event) -> Transition rows."""
     out = []
-    for r in doc_table(controller_lifecycle.__doc__, CONTROLLER_COLUMNS):
+    for r in doc_table(doc or controller_lifecycle.__doc__, CONTROLLER_COLUMNS):
         state, event, to, told, notes = r
         drivers = () if told == "-" else tuple(member(DriverCommand, c.strip(), r) for c in told.split(","))
         out.append(((member(ControllerState, state, r), member(ControllerEvent, event, r)),
@@ -118,12 +123,86 @@ def test_the_refused_commands_are_the_rows_marked_refused():
     assert refused[ControllerState.FAULT] == (ControllerEvent.ENABLE, ControllerEvent.TWIST)
 
 
+# ------------------------------------------- the comparison sees every kind of disagreement
+def edit_row(doc: str, columns: list[str], key: tuple[str, str], col: str | None = None, value: str = "",
+             drop: bool = False, twice: bool = False) -> str:
+    """`doc` with the table row whose state and event cells are `key` edited: cell `col` set to
+    `value`, or the row dropped, or the row written twice."""
+    lines = doc.splitlines()
+    header = next(i for i, line in enumerate(lines) if _CELLS.split(line.strip()) == columns)
+    for i in range(header + 1, len(lines)):
+        cells = _CELLS.split(lines[i].strip())
+        if cells[:2] != list(key):
+            continue
+        if drop:
+            del lines[i]
+        elif twice:
+            lines.insert(i, lines[i])
+        else:
+            assert col is not None
+            cells += [""] * (len(columns) - len(cells))
+            cells[columns.index(col)] = value
+            lines[i] = lines[i][:len(lines[i]) - len(lines[i].lstrip())] + "  ".join(cells).rstrip()
+        return "\n".join(lines)
+    raise AssertionError(f"no row {key} in the table {columns}")
+
+
+def _ctl(key, **edit):
+    return controller_doc_rows(edit_row(controller_lifecycle.__doc__, CONTROLLER_COLUMNS, key, **edit))
+
+
+def _drv(key, **edit):
+    return driver_doc_rows(edit_row(driver_lifecycle.__doc__, DRIVER_COLUMNS, key, **edit))
+
+
+_CTL, _DRV = controller_lifecycle.TRANSITIONS, driver_lifecycle.TRANSITIONS
+
+
+@pytest.mark.parametrize("rows, table, found", [
+    (lambda: _ctl(("FAULT", "RESET"), col="to", value="FAULT"), _CTL, "row FAULT RESET: docstring"),
+    (lambda: _ctl(("FAULT", "RESET"), col="drivers told", value="CLEAR_ERRORS"), _CTL, "row FAULT RESET: docstring"),
+    (lambda: _ctl(("FAULT", "RESET"), col="drivers told", value="DISABLE, CLEAR_ERRORS"), _CTL,
+     "row FAULT RESET: docstring"),
+    (lambda: _ctl(("INACTIVE", "DISABLE"), col="drivers told", value="-"), _CTL, "row INACTIVE DISABLE: docstring"),
+    (lambda: _ctl(("FAULT", "ENABLE"), col="notes", value="(counted)"), _CTL, "row FAULT ENABLE: docstring"),
+    (lambda: _ctl(("ACTIVE", "FAULT"), col="notes", value="refused"), _CTL, "row ACTIVE FAULT: docstring"),
+    (lambda: _ctl(("INACTIVE", "TWIST"), drop=True), _CTL, "row INACTIVE TWIST is in TRANSITIONS, not in the docstring"),
+    (lambda: _ctl(("INACTIVE", "TWIST"), col="state", value="ACTIVE"), _CTL,
+     "row ACTIVE TWIST is in the docstring, not in TRANSITIONS"),
+    (lambda: _ctl(("ACTIVE", "FAULT"), twice=True), _CTL, "row ACTIVE FAULT is in the docstring 2 times"),
+    (lambda: controller_doc_rows(), {k: v for k, v in _CTL.items() if k != (ControllerState.ACTIVE, ControllerEvent.RESET)},
+     "row ACTIVE RESET is in the docstring, not in TRANSITIONS"),
+    (lambda: controller_doc_rows(), {**_CTL, (ControllerState.FAULT, ControllerEvent.RESET): Transition(ControllerState.INACTIVE, (
+        DriverCommand.DISABLE, DriverCommand.CLEAR_ERRORS))}, "row FAULT RESET: docstring"),
+    (lambda: _drv(("FAULT", "CLEAR_ERRORS"), col="to", value="FAULT"), _DRV, "row FAULT CLEAR_ERRORS: docstring"),
+    (lambda: _drv(("ENABLED", "STOPPED"), drop=True), _DRV, "row ENABLED STOPPED is in TRANSITIONS, not in the docstring"),
+    (lambda: driver_doc_rows(), {**_DRV, (DriverState.ENABLED, DriverEvent.WATCHDOG_EXPIRED): DriverState.DISABLED},
+     "row ENABLED WATCHDOG_EXPIRED: docstring"),
+], ids=["ctl-to", "ctl-drivers-fewer", "ctl-drivers-order", "ctl-drivers-none", "ctl-not-refused", "ctl-refused",
+        "ctl-row-dropped", "ctl-row-added", "ctl-row-twice", "table-row-dropped", "table-drivers-order", "drv-to",
+        "drv-row-dropped", "table-drv-to"])
+def test_a_docstring_and_a_table_that_disagree_are_told_apart(rows, table, found):
+    """The equality tests above fail on any edit of one side: each edit is named in the diff."""
+    diff = table_diff(rows(), table)
+    assert any(found in line for line in diff), diff
+
+
+def test_rows_listed_in_another_order_are_told_apart():
+    doc = controller_lifecycle.__doc__
+    row = next(line for line in doc.splitlines() if _CELLS.split(line.strip())[:2] == ["INACTIVE", "RESET"])
+    lines = edit_row(doc, CONTROLLER_COLUMNS, ("INACTIVE", "RESET"), drop=True).splitlines()
+    at = next(i for i, line in enumerate(lines) if _CELLS.split(line.strip())[:2] == ["INACTIVE", "ENABLE"])
+    lines.insert(at, row)                       # INACTIVE RESET first
+    rows = controller_doc_rows("\n".join(lines))
+    assert table_diff(rows, controller_lifecycle.TRANSITIONS) == []          # the same rows ...
+    assert [k for k, _ in rows] != list(controller_lifecycle.TRANSITIONS)    # ... in another order
+
+
 # ================================================================ 2. the controller against its table
 TRANSITIONS = controller_lifecycle.TRANSITIONS
 _INACTIVE, _ACTIVE, _FAULT = ControllerState.INACTIVE, ControllerState.ACTIVE, ControllerState.FAULT
 DCMD_NAME = PROTO.choices("DriverCommand", "command")
-ALL_NODES = PROTO.names("DriverCommand", "node")["ALL"]
-DRIVER_FAULT = PROTO.names(PROTO.node("DriverFeedback", CFG.wheels[0].node_id).name, "state")["FAULT"]
+DRIVER_FAULT = FB_STATE["FAULT"]
 N = len(CFG.wheels)
 TICK_S = 1.0 / CFG.controller.loop_rate_hz
 #: long enough for every driver to have reported (twice) since anything the controller did
@@ -151,6 +230,7 @@ class ControllerLifecycle(RuleBasedStateMachine):
         self.faults = ControllerFault(0)
         self.refused = 0
         self.overridden = 0
+        self.dropped = 0
         self.told: list[str] = []        # DriverCommands the controller must have sent since the last check
         self.seen = 0                    # DriverCommand frames already checked
         self.faulted: set[int] = set()   # slots whose driver reports FAULT (until CLEAR_ERRORS)
@@ -233,6 +313,37 @@ class ControllerLifecycle(RuleBasedStateMachine):
         self.rig.run(TICK_S)
         self._fault(ControllerFault.ID_CLASH if how == "id clash" else ControllerFault.ESTOP)
 
+    @rule(frames=st.lists(st.sampled_from(["ENABLE", "DISABLE", "RESET", "ESTOP", "TWIST"]), min_size=1,
+                          max_size=MAX_PENDING_COMMANDS + 3))
+    def one_poll(self, frames):
+        """Lifecycle commands, e-stops and twists in one poll, in this order. Each e-stop latches
+        FAULT as it is received and voids every command and twist before it (they never apply nor
+        reach the drivers); the commands after the last one apply at the tick through the table,
+        in arrival order; more than MAX_PENDING_COMMANDS pending are dropped and counted. (Twists
+        come only before an e-stop: where one that stands lands among the commands is not the
+        table's to say.)"""
+        last = max((i for i, f in enumerate(frames) if f == "ESTOP"), default=-1)
+        frames = [f for i, f in enumerate(frames) if f != "TWIST" or i < last]
+        pending: list[str] = []
+        for f in frames:
+            if f == "TWIST":
+                self.rig.send_twist(0.3, 0.0, 0.2)
+            elif f == "ESTOP":
+                self.rig.estop()
+                self.overridden += len(pending)
+                pending = []
+                self._fault(ControllerFault.ESTOP)
+            else:
+                self.rig.command(f)
+                if len(pending) >= MAX_PENDING_COMMANDS:
+                    self.dropped += 1
+                else:
+                    pending.append(f)
+        self.rig.run(TICK_S)
+        for name in pending:
+            self._event(ControllerEvent[name])
+        self._judged()
+
     @rule(vx=st.sampled_from([0.0, 0.3, -0.5]))
     def twist(self, vx):
         self.rig.send_twist(vx, 0.0, 0.2)
@@ -284,9 +395,10 @@ class ControllerLifecycle(RuleBasedStateMachine):
         assert c.fault_bits == int(self.faults), c.faults
         assert c.refused_commands == self.refused
         assert c.commands_overridden == self.overridden
+        assert c.commands_dropped == self.dropped
         sent = self.rig.drv.decoded("DriverCommand")
         new, self.seen = sent[self.seen:], len(sent)
-        assert all(d["node"] == ALL_NODES for d in new)
+        assert all(d["node"] == BROADCAST for d in new)
         assert [DCMD_NAME[d["command"]] for d in new] == self.told
         self.told = []
         if self.state != _ACTIVE:

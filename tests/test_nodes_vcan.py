@@ -14,7 +14,7 @@ nodes get (one cansend frame is also worked out by hand and checked against the 
 verdicts come from the candump capture and its kernel timestamps, never from the test's own
 clock. No fixed sleeps: every wait polls the capture against a deadline (generous: everything is
 slow inside UML); the only sleeps pace the cansend stream. Every process is started through the
-``vcan_rig`` fixture (tests/vcan_rig.py's VcanRig, with the UML timing notes), which kills
+``vcan_rig`` fixture (tests/rigs.py's VcanRig, with the UML timing notes), which kills
 whatever is still running on teardown.
 """
 
@@ -26,12 +26,19 @@ import subprocess
 import time
 
 import pytest
-from vcan_rig import (ALL_NODES, CFG, CONFIG, DRV_ERR, FAULT_BIT, FB_STATE, FB_TIMEOUT_S, FEEDBACK, LOOP_S, P, REPORT_TICKS,
-                      ROOT, SETPOINT_FRAMES, ST, ST_STATE, Capture, VcanRig, controller_ticks, first_state, holocart_cmd,
-                      last_frame_time)
+from rigs import (BROADCAST, CONFIG, DRV_ERR, FAULT_BIT, FB_STATE, FEEDBACK, PROTO, ROOT, SETPOINT_FRAMES, ST, ST_STATE,
+                  UML_CFG, UML_REPORT_TICKS, Capture, VcanRig, controller_ticks, first_state, holocart_cmd,
+                  last_frame_time)
 from vcan_tools import can_utils
 
 pytestmark = pytest.mark.vcan
+
+P = PROTO
+#: the robot the node processes run: the reference robot with the UML overrides of tests/rigs.py
+CFG = UML_CFG
+LOOP_S = 1.0 / CFG.controller.loop_rate_hz
+FB_TIMEOUT_S = CFG.controller.feedback_timeout_s
+REPORT_TICKS = UML_REPORT_TICKS
 
 REL_TOL = 0.30              # odometry speed vs the commanded speed
 LATERAL_TOL_M = 0.03        # |cross-track| drift allowed (y when driving forward, x when sideways)
@@ -288,8 +295,8 @@ def test_estop_and_reset_commands(vcan_rig: VcanRig) -> None:
     # the reset's side effect on the bus, in the order of the controller's transition table:
     # DriverCommand(all, CLEAR_ERRORS), then (all, DISABLE), before the INACTIVE report
     dcmd = [(v["node"], v["command"]) for _, v in cap.decoded("DriverCommand", t_reset, t_back)]
-    assert dcmd == [(ALL_NODES, P.value("DriverCommand", "command", "CLEAR_ERRORS")),
-                    (ALL_NODES, P.value("DriverCommand", "command", "DISABLE"))], dcmd
+    assert dcmd == [(BROADCAST, P.value("DriverCommand", "command", "CLEAR_ERRORS")),
+                    (BROADCAST, P.value("DriverCommand", "command", "DISABLE"))], dcmd
     assert not cap.decoded("DriverCommand", before=t_reset)  # nothing else commanded the drivers
     # Reported promptly, counted in the controller's own ticks (the e-stop latches in the receive
     # handler, a command in the next tick; then the next ControllerState frame): a stall of the

@@ -3,7 +3,7 @@
 The controller and the drivers run as `holocart controller` / `holocart drivers` processes; a third
 python-can process sends (1) in-range setpoints with the controller's own id while the robot
 drives, then (2) a short flood of garbage. Verdicts come from the `candump -L` capture (see
-tests/vcan_rig.py for the rig and the UML timing notes).
+tests/rigs.py's VcanRig for the rig and the UML timing notes).
 """
 
 from __future__ import annotations
@@ -14,9 +14,13 @@ import textwrap
 
 import pytest
 
-from vcan_rig import CFG, FAULT_BIT, FB_STATE, FEEDBACK, P, REPORT_TICKS, ST, ST_STATE, VcanRig, first_state, holocart_cmd
+from rigs import FAULT_BIT, FB_STATE, FEEDBACK, PROTO, ST, ST_STATE, UML_CFG, UML_REPORT_TICKS, VcanRig, first_state, holocart_cmd
 
 pytestmark = pytest.mark.vcan
+
+P = PROTO
+CFG = UML_CFG                 # the robot the node processes run (the UML overrides of tests/rigs.py)
+REPORT_TICKS = UML_REPORT_TICKS
 
 #: a third node: send `frame` (hex) with `id` every `period` s for `for_s` s, or garbage as fast
 #: as the interface takes it (ids that are not holocart's and holocart ids with wrong lengths)
@@ -126,7 +130,7 @@ def test_spoofed_setpoints_then_a_flood_leave_the_robot_at_rest_and_every_node_r
         assert vcan_rig.stop(name) == 0, vcan_rig.output(name)
         assert "Traceback" not in vcan_rig.output(name), vcan_rig.output(name)
     vcan_rig.stop_capture()
-    assert CFG.controller.loop_rate_hz == 100   # (the UML overrides of vcan_rig)
+    assert CFG.controller.loop_rate_hz == 100   # (the UML overrides of tests/rigs.py)
 
 
 def test_reset_enable_after_an_estop_brings_the_robot_back(vcan_rig: VcanRig) -> None:
