@@ -23,7 +23,7 @@ from pathlib import Path
 import can
 import pytest
 
-from holocart.bus.codec import comment_bits, protocol
+from holocart.bus.codec import protocol
 from holocart.bus.factory import BusError, resolve_bus
 from holocart.firmware.config import BusConfig, load_robot
 
@@ -42,7 +42,7 @@ P = protocol()
 ST = P["ControllerState"]
 ODOM = P["OdomPose"]
 STATE = {name: v for v, name in P.choices("ControllerState", "state").items()}
-FAULT_BIT = {name: 1 << bit for name, bit in comment_bits(ST.signal("fault").comment).items()}
+FAULT_BIT = P.flags(ST.name, "fault")
 FEEDBACK_IDS = {P.node("DriverFeedback", w.node_id).frame_id for w in load_robot(CONFIG, SETS).wheels}
 
 SERVER = """\
@@ -165,7 +165,7 @@ def test_controller_and_drivers_as_two_processes_through_a_python_can_remote_ser
     rig.procs["drivers"].send_signal(signal.SIGKILL)
     fault = rig.wait_for("the controller to fault when the drivers die",
                          lambda: next((s for s in rig.states[n:] if s["state"] == STATE["FAULT"]), None))
-    assert fault["fault"] & FAULT_BIT["feedback timeout"], fault
+    assert fault["fault"] & FAULT_BIT["FEEDBACK_TIMEOUT"], fault
     assert rig.procs["controller"].poll() is None       # the controller itself keeps running
     assert "Traceback" not in rig.output("controller")
 
