@@ -17,6 +17,7 @@ Dask is an optional extra (`pip install holocart[dask]`).
 
 from __future__ import annotations
 
+import importlib
 import logging
 import multiprocessing
 import os
@@ -81,8 +82,6 @@ def parse_engine(text: str | None) -> "Engine":
 
 
 def _need_dask() -> None:
-    import importlib
-
     try:
         importlib.import_module("dask.distributed")
     except ImportError:

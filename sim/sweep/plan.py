@@ -9,6 +9,7 @@ the holocart version. Equal ids are one run (duplicate points are merged).
 
 from __future__ import annotations
 
+import difflib
 import glob
 import hashlib
 import itertools
@@ -20,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from holocart.firmware.config import (
@@ -32,6 +34,7 @@ from holocart.firmware.config import (
     validate,
     where_is,
 )
+from holocart.sim.bench.scenario import demo, load_scenario
 from holocart.sim.sweep.results import figure_names
 from holocart.sim.sweep.spec import Axis, SweepSpec, read_spec
 
@@ -159,8 +162,6 @@ def _points(spec: SweepSpec) -> list[dict]:
     if spec.samples is None:
         grids = [ax.grid_values() for ax in axes.values()]
         return [dict(zip(axes, combo)) for combo in itertools.product(*grids)]
-    import numpy as np
-
     n = spec.samples
     cols: dict[str, list] = {}
     for path, ax in axes.items():
@@ -171,8 +172,6 @@ def _points(spec: SweepSpec) -> list[dict]:
 
 
 def _draw(ax: Axis, rng, n: int) -> list:
-    import numpy as np
-
     def tidy(x: float) -> float:
         return float(f"{x:.{SAMPLE_DIGITS}g}")
 
@@ -232,8 +231,6 @@ def build_plan(path: str | Path, figure: str | None = None) -> Plan:
     runs: list[Run] = []
     ids: set[str] = set()
     merged = 0
-    from holocart.sim.bench.scenario import demo, load_scenario
-
     for ri, robot in enumerate(robots):
         data, rtext = read_yaml(robot.path)
         configs: dict[tuple, RobotConfig] = {}
@@ -283,8 +280,6 @@ def build_plan(path: str | Path, figure: str | None = None) -> Plan:
     figures = sorted(set(figure_names(phase_names)))
     chosen = figure if figure is not None else spec.figure
     if chosen not in figures:
-        import difflib
-
         close = difflib.get_close_matches(chosen, figures, n=1, cutoff=0.6)
         hint = f" (did you mean '{close[0]}'?)" if close else (
             " (e.g. worst.twist_error, worst.pose_error_m, bus_load_peak, phases.<phase>.twist_error)")

@@ -20,6 +20,7 @@ from typing import Any
 
 from holocart.sim.sweep.engine import Engine
 from holocart.sim.sweep.plan import Plan, Run
+from holocart.sim.sweep.progress import SweepProgress
 from holocart.sim.sweep.results import TIMING_FIELDS, read_record, write_csv, write_json_atomic
 from holocart.sim.sweep.worker import command, run_one
 
@@ -85,8 +86,6 @@ def run_sweep(plan: Plan, engine: Engine, out: Path, *, resume: bool = False, li
     called with each record as it is kept. KeyboardInterrupt (Ctrl-C) stops the engine at once and
     writes what was recorded, with `interrupted: true` in the summary (`--resume` runs the rest).
     """
-    from holocart.sim.sweep.progress import SweepProgress
-
     runs = plan.runs[:limit] if limit else list(plan.runs)
     (out / RUNS).mkdir(parents=True, exist_ok=True)
     tasks = [task_for(r, out, report, plan.version) for r in runs]

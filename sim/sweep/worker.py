@@ -18,10 +18,14 @@ import logging
 import os
 import shlex
 import socket
+import sys
 import threading
 import time
 import traceback
 from pathlib import Path
+
+from holocart.sim.sweep.plan import holocart_version
+from holocart.sim.sweep.results import flatten
 
 #: one run at a time per process: `holocart run` prints to sys.stdout, which a run captures
 #: (a Dask worker with several threads would otherwise mix their outputs; the GIL keeps a
@@ -34,8 +38,6 @@ class _CurrentStderr(logging.Handler):
     """Log records of a run go to whatever sys.stderr is while it runs (its captured output)."""
 
     def emit(self, record: logging.LogRecord) -> None:
-        import sys
-
         try:
             sys.stderr.write(self.format(record) + "\n")
         except Exception:  # pragma: no cover - never let logging break a run
@@ -80,8 +82,6 @@ def _last_line(text: str) -> str:
 
 def run_one(task: dict) -> dict:
     """Run one task (see `engine.task_for`) and return its record; never raises."""
-    from holocart.sim.sweep.plan import holocart_version
-
     with _RUN_LOCK:
         _setup_logging()
         t_wall, t0, c0 = time.time(), time.monotonic(), time.process_time()
@@ -118,8 +118,6 @@ def run_one(task: dict) -> dict:
                 rec["status"] = "error"
                 rec["reason"] = _last_line(text) or f"holocart run exited {code} without a summary"
             else:
-                from holocart.sim.sweep.results import flatten
-
                 rec["figures"] = flatten(summary)
                 rec["status"] = "pass" if summary["expectations"]["passed"] and code == 0 else "fail"
                 rec["reason"] = "" if rec["status"] == "pass" else _failed_checks(summary)
@@ -137,7 +135,7 @@ def run_one(task: dict) -> dict:
 
 def _call_run(argv: list[str]) -> tuple[int, str]:
     """`holocart run ARGV` through the CLI's own entry point; (exit code, what it printed)."""
-    from holocart.sim.cli.main import main
+    from holocart.sim.cli.main import main   # here: the CLI imports the sweep that imports this
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
