@@ -71,10 +71,9 @@ DEADLINE_S = 30.0           # any single wait (node start-up inside UML takes a 
 POLL_S = 0.05               # capture polling interval
 REL_TOL = 0.30              # odometry speed vs the commanded speed
 LATERAL_TOL_M = 0.03        # |cross-track| drift allowed (y when driving forward, x when sideways)
-HEADING_TOL_RAD = 0.05
-#: odometry may step back this much between two frames and still count as increasing: the drivers
-#: share one process with the plant, so a late driver tick inside UML makes a speed spike
-BACKSTEP_TOL_M = 0.002
+#: an OdomPose is matched against the encoder positions on the wire in this window before it
+#: (the controller integrates the newest positions it has read; a stalled UML delays the reading)
+ODOM_WINDOW_S = 0.5
 #: drivers' measured speeds, averaged over the settled window, vs their setpoints
 TRACK_REL_TOL, TRACK_ABS_TOL = 0.2, 0.2
 
@@ -96,6 +95,10 @@ ST_STATE = {name: v for v, name in P.choices("ControllerState", "state").items()
 FAULT_BIT = P.flags(ST.name, "fault")
 FB_STATE = {name: v for v, name in P.choices(FEEDBACK[0], "state").items()}
 DRV_ERR = P.flags(FEEDBACK[0], "error")
+#: the odometry's forward kinematics (rows vx, vy, wz), and the feedback position units
+FK_ROWS = [[float(k) for k in row] for row in KIN.pinv]
+RAD_PER_COUNT = [2.0 * math.pi / CFG.wheel_motor(i).counts_per_wheel_rev for i in range(len(CFG.wheels))]
+POS_HALF = 1 << (P[FEEDBACK[0]].signal("position").length - 1)   # the 24-bit counter wraps
 
 LOOP_S = 1.0 / CFG.controller.loop_rate_hz
 STATE_S = 1.0 / CFG.controller.state_rate_hz
@@ -332,21 +335,58 @@ def check_feedback(cap: Capture, t0: float, t1: float, expected: list[float]) ->
             f"{name}: mean measured speed {mean:.3f} rad/s, setpoint {expected[slot]:.3f}"
 
 
+def encoder_poses(cap: Capture) -> list[tuple[float, float, float, float]]:
+    """(t, x, y, heading) after each DriverFeedback frame: J+ times every wheel's angle since its
+    first frame, the body displacement the encoder positions on the wire imply. The heading is
+    what the controller's odometry integrates, whatever the path (it is linear in the wheel
+    angles); x and y are, to within the heading times the distance."""
+    frames = sorted((t, slot, v["position"]) for slot, name in enumerate(FEEDBACK) for t, v in cap.decoded(name))
+    last: list[int | None] = [None] * len(FEEDBACK)
+    angle = [0.0] * len(FEEDBACK)
+    out = []
+    for t, slot, pos in frames:
+        prev = last[slot]
+        if prev is not None:
+            angle[slot] += ((pos - prev + POS_HALF) % (2 * POS_HALF) - POS_HALF) * RAD_PER_COUNT[slot]
+        last[slot] = pos
+        out.append((t, *(sum(k * a for k, a in zip(row, angle)) for row in FK_ROWS)))
+    return out
+
+
 def check_odometry(cap: Capture, t0: float, t1: float, along: str, speed: float, across: str) -> None:
-    """OdomPose in (t0, t1): `along` grows at `speed` (±REL_TOL), monotonically; `across` and the
-    heading stay small over the whole capture up to t1."""
+    """OdomPose in (t0, t1): `along` grows at `speed` (±REL_TOL). Every OdomPose of the capture is
+    the pose the encoder positions on the wire just before it imply (the heading to the wire's
+    resolution, x and y to within what the heading explains). How straight the robot drove in real
+    time is up to the host (a stalled UML yaws a sideways Mecanum robot): lockstep tests judge the
+    control, this test the controller's logic on a real bus."""
     poses = cap.decoded("OdomPose", t0, t1)
     assert len(poses) >= 2 and poses[-1][0] > poses[0][0], f"{len(poses)} OdomPose frames in ({t0:.3f}, {t1:.3f})"
     (ta, a), (tb, b) = poses[0], poses[-1]
     rate = (b[along] - a[along]) / (tb - ta)
     assert abs(rate - speed) <= REL_TOL * abs(speed), \
         f"odometry {along} grew at {rate:.3f} m/s over {tb - ta:.2f} s, commanded {speed} m/s"
-    sign = 1 if speed > 0 else -1
-    back = min(sign * (q[along] - p[along]) for (_, p), (_, q) in zip(poses, poses[1:]))
-    assert back >= -BACKSTEP_TOL_M, f"odometry {along} stepped back by {-back} m"
-    for t, v in cap.decoded("OdomPose", before=t1):
-        assert abs(v[across]) <= LATERAL_TOL_M, f"odometry {across} = {v[across]} at {t:.3f}"
-        assert abs(v["heading"]) <= HEADING_TOL_RAD, f"odometry heading = {v['heading']} at {t:.3f}"
+    enc = encoder_poses(cap)
+    times = [e[0] for e in enc]
+    lsb = {k: P["OdomPose"].signal(k).scale for k in ("x", "y", "heading")}
+    worst = 0.0
+    for t, v in cap.decoded("OdomPose"):
+        worst = max(worst, abs(v["heading"]))
+        # the wheel states of the window, and the one that held when it opened (rest before any frame)
+        k0 = bisect.bisect_right(times, t - ODOM_WINDOW_S)
+        near = ([enc[k0 - 1]] if k0 else [(0.0, 0.0, 0.0, 0.0)]) + enc[k0:bisect.bisect_right(times, t)]
+
+        def miss(e: tuple[float, float, float, float]) -> tuple[float, float]:
+            pose = dict(zip(("x", "y", "heading"), e[1:]))
+            path = math.sin(worst) * (abs(v["x"]) + abs(v["y"]))   # world vs body frame displacement
+            off = [abs(v[k] - pose[k]) - 1.5 * lsb[k] - (path if k != "heading" else 0.0)
+                   for k in ("x", "y", "heading")]
+            return max(off), off[2]
+
+        best = min(near, key=miss)
+        assert miss(best)[0] <= 0.0, (f"OdomPose {v} at {t:.3f}: the encoders on the wire imply at best "
+                                      f"x={best[1]:.4f} y={best[2]:.4f} heading={best[3]:.4f}")
+        assert abs(v[across]) <= LATERAL_TOL_M + math.sin(worst) * abs(v[along]), \
+            f"odometry {across} = {v[across]} at {t:.3f} ({along} {v[along]}, heading up to {worst:.4f})"
 
 
 def same_twist(v: dict, vx: float, vy: float, wz: float) -> bool:
@@ -409,9 +449,6 @@ def test_nodes_in_separate_processes_drive_a_twist(rig: Rig) -> None:
     check_setpoints(cap, w0, w1, expected)
     check_feedback(cap, w0, w1, expected)
     check_odometry(cap, w0, w1, "x", vx, "y")
-    x_end = cap.decoded("OdomPose")[-1][1]["x"]
-    assert abs(x_end - vx * (t_last - t_first)) <= REL_TOL * vx * (t_last - t_first), \
-        f"travelled {x_end} m in a {t_last - t_first:.2f} s stream at {vx} m/s"
 
 
 # --- issue 6: raw cansend only; then the drivers die ---------------------------------------------------

@@ -7,8 +7,9 @@ next to the whole-robot bench, so that both assemble nodes the same way.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import can
 from can.interfaces.socketcan import SocketcanBus
@@ -22,6 +23,8 @@ from holocart.firmware.runtime.scheduler import Scheduler
 from holocart.sim.plant.plant import Plant
 
 __all__ = ["ControllerSide", "DriversSide", "accept_only_own_frames"]
+
+log = logging.getLogger(__name__)
 
 
 def accept_only_own_frames(bus: can.BusABC, node: Node) -> None:
@@ -67,6 +70,7 @@ class DriversSide:
     cfg: RobotConfig
     plant: Plant
     nodes: list[MotorDriver]
+    errors: dict[int, int] = field(default_factory=dict)   # node id -> ticks that raised
 
     @classmethod
     def build(cls, cfg: RobotConfig, open_bus: Callable[[], can.BusABC], buses: list[can.BusABC]) -> DriversSide:
@@ -82,15 +86,28 @@ class DriversSide:
         return cls(cfg, plant, nodes)
 
     def schedule(self, clock: Clock) -> Scheduler:
-        """The plant steps up to each driver instant in its fixed steps: one wake-up per driver
-        period (every distinct instant costs a sleep and a spin), then every driver."""
-        cfg = self.cfg
-        period = 1.0 / cfg.drivers.loop_rate_hz
+        """One task per driver period (every distinct instant costs a sleep and a spin): the plant
+        steps up to the instant in its fixed steps, then every driver runs *at that instant*. As
+        separate tasks each driver would read its own, later time from the clock (after the plant
+        and the drivers before it, a millisecond or more in User-Mode Linux, plus any preemption)
+        and attribute to it encoder counts of the plant's earlier time: under a loaded host that
+        jitter alone made the wheels drift apart by up to 50 % and a sideways robot yaw."""
+        period = 1.0 / self.cfg.drivers.loop_rate_hz
         sched = Scheduler(clock, catch_exceptions=True)
-        sched.add("plant", max(cfg.plant.step_s, period), self.plant.advance)
-        for d in self.nodes:
-            sched.add_node(d, period, name=f"driver{d.node_id}")
+        sched.add("drivers", period, self.world_tick)
         return sched
+
+    def world_tick(self, now: float) -> None:
+        """The plant up to `now`, then each driver's poll and tick at `now`. A driver that raises
+        is logged and counted; the others still run (the scheduler's catch_exceptions, per node)."""
+        self.plant.advance(now)
+        for d in self.nodes:
+            try:
+                d.poll(now)
+                d.tick(now)
+            except Exception:
+                self.errors[d.node_id] = self.errors.get(d.node_id, 0) + 1
+                log.exception("driver %d raised", d.node_id)
 
     @property
     def node_ids(self) -> Sequence[int]:
@@ -98,5 +115,6 @@ class DriversSide:
 
     def report(self) -> dict:
         t = self.plant.truth()
-        return {"drivers": {d.node_id: d.counters() for d in self.nodes},
+        return {"drivers": {d.node_id: {**d.counters(), "tick_errors": self.errors.get(d.node_id, 0)}
+                            for d in self.nodes},
                 "truth": {"x": t.x, "y": t.y, "heading": t.heading, "vx": t.vx, "vy": t.vy, "wz": t.wz}}
