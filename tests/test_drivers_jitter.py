@@ -106,19 +106,19 @@ def test_wheels_track_together_on_a_host_that_stalls_every_third_wakeup(seed: in
     assert clock.stalls > 100                          # the host really was jittery
     want = CFG.kinematics().ik(vx, vy, 0.0)
     for slot, (got, w) in enumerate(zip(speeds, want)):
-        assert abs(got - w) <= 0.05 * abs(w), f"wheel {slot}: {got:.3f} rad/s on average, setpoint {w:.3f}"
+        assert abs(got - w) <= 0.01 * abs(w), f"wheel {slot}: {got:.3f} rad/s on average, setpoint {w:.3f}"
     # the wheels agree with each other: the robot keeps its heading and does not crab
-    assert abs(truth.heading) <= 0.01, truth.heading
+    assert abs(truth.heading) <= 0.002, truth.heading
     across = truth.y if vx else truth.x
-    assert abs(across) <= 0.01, (truth.x, truth.y)
+    assert abs(across) <= 0.002, (truth.x, truth.y)
     assert not drivers.errors
 
 
 def test_quiet_host_is_the_reference() -> None:
-    """Without stalls the same run tracks to the estimator's resolution (what the bound above is
-    measured against)."""
+    """Without stalls the same run is the reference the bounds above are set against (measured:
+    0.001 % quiet, <= 0.04 % stalled; the drivers as separate tasks: up to 50 %, heading 0.24 rad)."""
     truth, speeds, clock, _ = drive(1, 0.3, 0.0, p=0.0)
     assert clock.stalls == 0
     want = CFG.kinematics().ik(0.3, 0.0, 0.0)
-    assert all(abs(got - w) <= 0.01 * abs(w) for got, w in zip(speeds, want)), speeds
+    assert all(abs(got - w) <= 0.001 * abs(w) for got, w in zip(speeds, want)), speeds
     assert abs(truth.heading) <= 1e-3

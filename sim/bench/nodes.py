@@ -87,24 +87,29 @@ class DriversSide:
 
     def schedule(self, clock: Clock) -> Scheduler:
         """One task per driver period (every distinct instant costs a sleep and a spin): the plant
-        steps up to the instant in its fixed steps, then every driver runs *at that instant*. As
-        separate tasks each driver would read its own, later time from the clock (after the plant
-        and the drivers before it, a millisecond or more in User-Mode Linux, plus any preemption)
-        and attribute to it encoder counts of the plant's earlier time: under a loaded host that
-        jitter alone made the wheels drift apart by up to 50 % and a sideways robot yaw."""
+        steps up to the instant in its fixed steps, then every driver runs at the plant's time, so
+        the encoder count a driver reads and the time it reads it at agree (its speed estimate
+        divides one by the other), however late a loaded host wakes it. As separate tasks each
+        driver would read its own, later time from the clock (after the plant and the drivers
+        before it, a millisecond or more in User-Mode Linux, plus any preemption) and attribute
+        to it encoder counts of the plant's earlier time: under a loaded host that jitter alone
+        made the wheels drift apart by up to 50 % and a sideways robot yaw."""
         period = 1.0 / self.cfg.drivers.loop_rate_hz
         sched = Scheduler(clock, catch_exceptions=True)
         sched.add("drivers", period, self.world_tick)
         return sched
 
     def world_tick(self, now: float) -> None:
-        """The plant up to `now`, then each driver's poll and tick at `now`. A driver that raises
-        is logged and counted; the others still run (the scheduler's catch_exceptions, per node)."""
-        self.plant.advance(now)
+        """The plant up to `now`, then each driver's poll and tick at the step boundary just
+        reached (the encoders' instant). A driver that raises is logged and counted; the others
+        still run (the scheduler's catch_exceptions, per node)."""
+        plant = self.plant
+        plant.advance(now)
+        t = plant.time
         for d in self.nodes:
             try:
-                d.poll(now)
-                d.tick(now)
+                d.poll(t)
+                d.tick(t)
             except Exception:
                 self.errors[d.node_id] = self.errors.get(d.node_id, 0) + 1
                 log.exception("driver %d raised", d.node_id)
