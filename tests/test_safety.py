@@ -22,7 +22,7 @@ from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, ru
 from holocart.bus.codec import protocol
 from holocart.firmware.driver.node import STOP_SETTLE_S
 from holocart.sim.cli.main import main
-from rigs import CFG, D, DT, ControllerRig, DriverRig, close_buses, with_drivers
+from rigs import CFG, D, DT, ControllerRig, DriverRig, close_buses, with_controller, with_drivers
 
 PROTO = protocol()
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,6 +68,44 @@ def test_commands_after_the_estop_in_the_same_poll_still_apply_in_order():
     r.command("ENABLE")
     r.run(0.1)
     assert r.state == "ACTIVE" and r.ctl.faults == ()
+
+
+@pytest.mark.parametrize("order, final", [(("TWIST", "DISABLE"), "INACTIVE"), (("DISABLE", "TWIST"), "ACTIVE")])
+def test_auto_enable_applies_a_twist_where_it_arrived_among_the_commands(order, final):
+    r = ControllerRig(with_controller(CFG, auto_enable=True))
+    r.run(0.05)
+    for item in order:
+        r.send_twist(0.3, 0.0, 0.0) if item == "TWIST" else r.command(item)
+    r.run(0.001)
+    assert r.state == final
+
+
+def test_a_twist_before_a_reset_in_one_poll_does_not_reactivate_a_faulted_auto_enable_robot():
+    r = ControllerRig(with_controller(CFG, auto_enable=True))
+    r.stream(0.3, 0.0, 0.0)
+    r.run(0.2)
+    r.estop()
+    r.run(0.01)
+    r.stop_stream()
+    assert r.state == "FAULT"
+    refused = r.ctl.refused_commands
+    r.send_twist(0.3, 0.0, 0.0)                  # received in FAULT: refused ...
+    r.command("RESET")                           # ... then the reset: INACTIVE, not ACTIVE
+    r.run(0.001)
+    assert r.state == "INACTIVE" and r.ctl.refused_commands == refused + 1
+
+
+def test_an_id_clash_after_a_reset_in_the_same_poll_keeps_the_latch():
+    r = ControllerRig()
+    r.command("ENABLE")
+    r.run(0.1)
+    r.bus.inject(PROTO["WheelSetpoints_0"].message({"speed_0": 1.0, "speed_1": 1.0}))
+    r.run(0.01)
+    assert r.state == "FAULT" and r.ctl.faults == ("id_clash",)
+    r.command("RESET")
+    r.bus.inject(PROTO["WheelSetpoints_0"].message({"speed_0": 1.0, "speed_1": 1.0}))
+    r.run(0.01)
+    assert r.state == "FAULT" and r.ctl.faults == ("id_clash",) and r.ctl.commands_overridden == 1
 
 
 _ITEMS = ("ESTOP", "RESET", "ENABLE", "DISABLE", "TWIST")

@@ -28,7 +28,9 @@ FAULT comes with its flags: ESTOP (the EStop frame, latched inside the receive h
 every command received before it in the same poll), FEEDBACK_TIMEOUT, DRIVER_ERROR,
 DRIVER_DISABLED (ACTIVE only: driver supervision), BUS_ERROR (setpoints cannot be sent), ID_CLASH
 (another node sends one of the controller's own frames: the drivers are told to QUICK_STOP,
-since our setpoints can no longer be told from theirs).
+since our setpoints can no longer be told from theirs; like the e-stop it latches in the receive
+handler and voids what came before it in the poll). Commands and twists of one poll are applied
+in arrival order (a twist before a RESET is refused in FAULT; before a DISABLE it auto-enables first).
 """
 
 from __future__ import annotations

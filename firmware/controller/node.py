@@ -191,6 +191,7 @@ class MotionController(Node):
         self._tw_field = False
         self._tw_time: float | None = None
         self._tw_new = False
+        self._tw_at = 0
         self.last_seq = 0
         self.twists_received = 0
         self._pending: list[ControllerEvent] = []
@@ -232,6 +233,7 @@ class MotionController(Node):
         self._tw_field = field
         self._tw_time = self._rx_now
         self._tw_new = True
+        self._tw_at = len(self._pending)   # where it falls among this poll's commands
         self.last_seq = seq
         self.twists_received += 1
 
@@ -246,11 +248,15 @@ class MotionController(Node):
         """Latch FAULT now; whatever arrived before the e-stop in this poll is void (it must not
         clear the latch when the tick applies it, nor reach the drivers)."""
         self.estops += 1
+        self._void_pending()
+        self._enter_fault(_F_ESTOP, self._rx_now)
+
+    def _void_pending(self) -> None:
+        """A latch inside the handler: the commands and the twist received before it are void."""
         if self._pending:
             self.commands_overridden += len(self._pending)
             self._pending.clear()
         self._tw_new = False
-        self._enter_fault(_F_ESTOP, self._rx_now)
 
     def on_id_clash(self, frame_id: int) -> None:
         """Another node sends one of our frames: FAULT, and stop the drivers, whose setpoints can
@@ -258,6 +264,7 @@ class MotionController(Node):
         if not self._fault & _F_CLASH:
             log.warning("%s: id clash: another node sends 0x%03x", self.name, frame_id)
             self._drv_tx.extend(TRANSITIONS[(self._state, ControllerEvent.ID_CLASH)].drivers)
+        self._void_pending()      # a RESET before it in this poll must not clear the latch
         self._enter_fault(_F_CLASH, self._rx_now)
 
     # ============================================================================================
@@ -325,15 +332,23 @@ class MotionController(Node):
         n = self.n
         lim = self.limiter
 
-        # 1. inputs: lifecycle commands in arrival order, auto-enable, driver supervision
-        if self._pending:
-            for c in self._pending:
-                self._apply(c, now)
-            self._pending.clear()
+        # 1. inputs: lifecycle commands and the twist (auto-enable; refused in FAULT) in arrival
+        # order, driver supervision
+        pending = self._pending
         if self._tw_new:
             self._tw_new = False
+            k = self._tw_at          # the last twist of the poll came after k commands
+            for c in pending[:k]:
+                self._apply(c, now)
             if self._state != _INACTIVE or self.auto_enable:
                 self._apply(ControllerEvent.TWIST, now)
+            for c in pending[k:]:
+                self._apply(c, now)
+            pending.clear()
+        elif pending:
+            for c in pending:
+                self._apply(c, now)
+            pending.clear()
         fault = self.supervision.check(now, self._state == _ACTIVE)
         if fault:
             self._enter_fault(fault, now)
