@@ -1,4 +1,4 @@
-"""Fast frame codecs compiled from bus/holocart.dbc at load time.
+"""Fast frame codecs compiled from a DBC (bus/holocart.dbc, ODrive's CAN Simple DBCs) at load time.
 
 cantools is the reference (and is used to load the DBC), but its encode/decode cost ~14/3.5 µs
 per frame, too slow for a 1 kHz control loop simulated many times faster than real time. Here every
@@ -21,6 +21,15 @@ Rules the codecs apply (all read from the DBC):
 * ... except signals with the DBC signal attribute ``HcWrap = 1`` (DriverFeedback ``position``,
   a 24-bit counter): those are encoded modulo 2^length and never count as saturated.
 * unused bits are 0 (cantools ``padding=False``).
+* IEEE float signals (DBC ``SIG_VALTYPE_ ... : 1`` float32, ``: 2`` float64, as ODrive's) are
+  packed with :mod:`struct` inside the generated code: raw = (value - offset) / scale rounded to
+  the float's precision (IEEE round to nearest, as cantools/bitstruct), value = raw * scale +
+  offset. They saturate like the others: at the DBC range if it gives one, else at the
+  format's largest finite value; NaN goes to 0 (flagged), so no NaN or infinity is ever sent.
+  Received NaN or infinities decode as such (the receiver checks them).
+* messages without signals (DLC 0, e.g. ODrive's ``Estop``) encode to ``b''``.
+* multiplexed signals are not supported: :class:`Protocol` refuses a DBC that has them unless
+  told to leave those messages out (ODrive's ``RxSdo``/``TxSdo``, which no profile needs).
 
 Received frames are classified by :meth:`Protocol.decode_message`, which raises
 :class:`FrameError` with a ``.reason`` in :data:`FRAME_ERROR_REASONS` for frames a node must count
@@ -29,8 +38,11 @@ and drop (never let through as an exception that stops the node).
 
 from __future__ import annotations
 
+import copy
 import functools
+import math
 import re
+import struct
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -90,6 +102,7 @@ class SignalSpec:
     shift: int              # bit position of the LSB in the little/big-endian frame integer
     raw_min: int
     raw_max: int
+    is_float: bool = False  # IEEE float (length 32 or 64); raw is its bit pattern
 
     @property
     def mask(self) -> int:
@@ -103,17 +116,29 @@ def _attr(obj: Any, name: str, default: Any = None) -> Any:
     return dbc.attributes[name].value
 
 
+#: the largest finite value of an IEEE float of each length
+_FLOAT_MAX = {32: struct.unpack("<f", struct.pack("<I", 0x7F7FFFFF))[0], 64: float.fromhex("0x1.fffffffffffffp+1023")}
+
+
 def _signal_spec(sig: Any, length_bytes: int, wrap_default: int) -> SignalSpec:
     conv = sig.conversion
-    if conv.is_float:
-        raise NotImplementedError(f"signal {sig.name}: IEEE float signals are not supported")
     if sig.multiplexer_ids or sig.is_multiplexer:
         raise NotImplementedError(f"signal {sig.name}: multiplexed signals are not supported")
     n = sig.length
+    is_float = bool(conv.is_float)
+    if is_float and n not in _FLOAT_MAX:
+        raise NotImplementedError(f"signal {sig.name}: {n}-bit IEEE floats are not supported (32 or 64)")
     raw_min, raw_max = (-(1 << (n - 1)), (1 << (n - 1)) - 1) if sig.is_signed else (0, (1 << n) - 1)
     scale, offset = conv.scale, conv.offset
-    lo_raw_scaled = raw_min * scale + offset
-    hi_raw_scaled = raw_max * scale + offset
+    if is_float:  # the scaled range of the float's finite values
+        lo_raw_scaled = -_FLOAT_MAX[n] * abs(scale) + offset
+        hi_raw_scaled = _FLOAT_MAX[n] * abs(scale) + offset
+        if not (math.isfinite(lo_raw_scaled) and math.isfinite(hi_raw_scaled)):
+            lo_raw_scaled, hi_raw_scaled = -_FLOAT_MAX[64], _FLOAT_MAX[64]
+        raw_min, raw_max = 0, (1 << n) - 1   # the bit pattern
+    else:
+        lo_raw_scaled = raw_min * scale + offset
+        hi_raw_scaled = raw_max * scale + offset
     if scale < 0:
         lo_raw_scaled, hi_raw_scaled = hi_raw_scaled, lo_raw_scaled
     # saturation bounds: the DBC range, narrowed to what the bits can hold
@@ -123,15 +148,15 @@ def _signal_spec(sig: Any, length_bytes: int, wrap_default: int) -> SignalSpec:
         shift = sig.start
     else:  # MSB at byte start//8, bit start%8; contiguous downwards in the big-endian integer
         shift = (length_bytes - 1 - sig.start // 8) * 8 + sig.start % 8 - (n - 1)
-    integral = isinstance(conv, (IdentityConversion, LinearIntegerConversion)) or isinstance(
-        getattr(conv, "_conversion", None), (IdentityConversion, LinearIntegerConversion))
+    integral = not is_float and (isinstance(conv, (IdentityConversion, LinearIntegerConversion)) or isinstance(
+        getattr(conv, "_conversion", None), (IdentityConversion, LinearIntegerConversion)))
     return SignalSpec(
         name=sig.name, start=sig.start, length=n, byte_order=sig.byte_order,
         is_signed=sig.is_signed, scale=scale, offset=offset, minimum=minimum, maximum=maximum,
         dbc_minimum=sig.minimum, dbc_maximum=sig.maximum,
         unit=sig.unit or "", wrap=bool(_attr(sig, "HcWrap", wrap_default)), is_int=integral,
         choices={int(k): str(v) for k, v in conv.choices.items()} if conv.choices else None,
-        comment=sig.comment, shift=shift, raw_min=raw_min, raw_max=raw_max)
+        comment=sig.comment, shift=shift, raw_min=raw_min, raw_max=raw_max, is_float=is_float)
 
 
 def _clip(v: float, lo: float, hi: float) -> float:
@@ -159,7 +184,12 @@ def _compile(msg: Any, specs: Sequence[SignalSpec]) -> tuple[Any, Any, str]:
     """
     L = msg.length
     names = [f"v{i}" for i in range(len(specs))]
-    ns: dict[str, Any] = {"_clip": _clip, "_lin_int": _lin_int}
+    ns: dict[str, Any] = {"_clip": _clip, "_lin_int": _lin_int,
+                          # IEEE floats: value -> bit pattern -> value, one struct call each way
+                          "_f32_bits": lambda v, _p=struct.Struct("<f").pack, _u=struct.Struct("<I").unpack: _u(_p(v))[0],
+                          "_bits_f32": lambda r, _p=struct.Struct("<I").pack, _u=struct.Struct("<f").unpack: _u(_p(r))[0],
+                          "_f64_bits": lambda v, _p=struct.Struct("<d").pack, _u=struct.Struct("<Q").unpack: _u(_p(v))[0],
+                          "_bits_f64": lambda r, _p=struct.Struct("<Q").pack, _u=struct.Struct("<d").unpack: _u(_p(r))[0]}
     unpack = f"    {', '.join(names)}{',' if len(names) == 1 else ''} = values" if specs else ""
     checks: list[str] = []
     le_terms: list[tuple[str, str]] = []
@@ -167,14 +197,17 @@ def _compile(msg: Any, specs: Sequence[SignalSpec]) -> tuple[Any, Any, str]:
     slow = ["def _encode_sat(values, _round=round):", unpack, "    s = False"]
     for i, sp in enumerate(specs):
         v = names[i]
-        if sp.is_int and (sp.scale != 1 or sp.offset != 0):
+        if sp.is_float:
+            num = f"({v} - {sp.offset!r})" if sp.offset != 0 else v
+            raw = f"_f{sp.length}_bits({num}{f' / {sp.scale!r}' if sp.scale != 1 else ''})"
+        elif sp.is_int and (sp.scale != 1 or sp.offset != 0):
             raw = f"_lin_int({v}, {int(sp.scale)}, {int(sp.offset)})"
         elif sp.scale == 1 and sp.offset == 0:
             raw = f"_round({v})"
         else:
             num = f"({v} - {sp.offset!r})" if sp.offset != 0 else v
             raw = f"_round({num} / {sp.scale!r})"
-        if sp.wrap or sp.is_signed:
+        if (sp.wrap or sp.is_signed) and not sp.is_float:
             raw = f"({raw} & {sp.mask})"
         if not sp.wrap:
             lo, hi = repr(float(sp.minimum)), repr(float(sp.maximum))
@@ -211,7 +244,9 @@ def _compile(msg: Any, specs: Sequence[SignalSpec]) -> tuple[Any, Any, str]:
     for sp in specs:
         src = "u" if sp.byte_order == "little_endian" else "b"
         raw = f"(({src} >> {sp.shift}) & {sp.mask})" if sp.shift else f"({src} & {sp.mask})"
-        if sp.is_signed:
+        if sp.is_float:
+            raw = f"_bits_f{sp.length}({raw})"
+        elif sp.is_signed:
             half = 1 << (sp.length - 1)
             raw = f"(({raw} ^ {half}) - {half})"
         if sp.scale == 1 and sp.offset == 0:
@@ -345,6 +380,24 @@ class MessageCodec:
                 out.append(sp.name)
         return tuple(out)
 
+    def moved(self, frame_id: int, name: str | None = None, senders: tuple[str, ...] | None = None,
+              receivers: tuple[str, ...] | None = None) -> MessageCodec:
+        """The same layout at another id (and name): a relocated frame, or one per-node instance of
+        a template (ODrive's frames are node << 5 | cmd). Shares the compiled encoder/decoder."""
+        c = copy.copy(self)
+        c.frame_id = int(frame_id)
+        c.attributes = dict(self.attributes)
+        if name is not None:
+            c.name = name
+            m = _NODE_SUFFIX.match(name)
+            c.kind = m["kind"] if m else name
+            c.index = int(m["n"]) if m else None
+        if senders is not None:
+            c.senders = tuple(senders)
+        if receivers is not None:
+            c.receivers = tuple(receivers)
+        return c
+
     def __repr__(self) -> str:
         return f"<MessageCodec {self.name} 0x{self.frame_id:03X} [{self.length}] {', '.join(self.signal_names)}>"
 
@@ -363,12 +416,18 @@ def _message_attributes(msg: Any) -> dict[str, Any]:
     return out
 
 
+def _is_multiplexed(msg: Any) -> bool:
+    return any(s.multiplexer_ids or s.is_multiplexer for s in msg.signals)
+
+
 class Protocol:
     """All message codecs of one DBC, by name and by frame id, plus frame classification."""
 
-    def __init__(self, db: Any):
+    def __init__(self, db: Any, skip_multiplexed: bool = False):
+        """skip_multiplexed: leave out messages with multiplexed signals (not supported) instead of
+        refusing the DBC."""
         self.db = db
-        defs = db.dbc.attribute_definitions if db.dbc else {}
+        defs = db.dbc.attribute_definitions if db and db.dbc else {}
         self._msg_defaults: dict[str, Any] = {}
         wrap_default = 0
         for name, d in defs.items():
@@ -377,13 +436,33 @@ class Protocol:
                 wrap_default = int(default or 0)
             elif d.kind == "BO_":
                 self._msg_defaults[name] = default
-        self.codecs: tuple[MessageCodec, ...] = tuple(MessageCodec(m, wrap_default) for m in db.messages)
-        for c in self.codecs:
+        messages = [m for m in db.messages if not (skip_multiplexed and _is_multiplexed(m))] if db else []
+        codecs = tuple(MessageCodec(m, wrap_default) for m in messages)
+        for c in codecs:
             for k, v in self._msg_defaults.items():
                 c.attributes.setdefault(k, v)
-        self._by_name = {c.name: c for c in self.codecs}
-        self._by_id = {c.frame_id: c for c in self.codecs if not c.is_extended_id}
+        self._index(codecs)
+
+    def _index(self, codecs: tuple[MessageCodec, ...]) -> None:
+        self.codecs: tuple[MessageCodec, ...] = codecs
+        self._by_name = {c.name: c for c in codecs}
+        self._by_id = {c.frame_id: c for c in codecs if not c.is_extended_id}
+        if len(self._by_name) != len(codecs) or len(self._by_id) != sum(1 for c in codecs if not c.is_extended_id):
+            names = [c.name for c in codecs]
+            dup = sorted({n for n in names if names.count(n) > 1}
+                         | {f"0x{c.frame_id:03X}" for c in codecs if [d.frame_id for d in codecs].count(c.frame_id) > 1})
+            raise ProtocolError(f"two frames share a name or an id: {', '.join(dup)}")
         self.by_id = self._by_id.get  # type: ignore[method-assign,assignment]  # (a bound dict.get: fast)
+
+    @classmethod
+    def from_codecs(cls, codecs: Sequence[MessageCodec], db: Any = None) -> Protocol:
+        """A protocol made of given codecs (relocated or per-node copies, several DBCs together);
+        ProtocolError if two share a name or an id."""
+        self = cls.__new__(cls)
+        self.db = db
+        self._msg_defaults = {}
+        self._index(tuple(codecs))
+        return self
 
     def by_id(self, frame_id: int) -> MessageCodec | None:  # replaced per instance
         return self._by_id.get(frame_id)

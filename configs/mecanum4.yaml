@@ -47,31 +47,52 @@ controller:
   state_rate_hz: 10
 
 drivers:
+  protocol: holocart            # the drivers' wire: holocart (bus/holocart.dbc) or odrive (ODrive CAN Simple)
   loop_rate_hz: 1000
   velocity_kp_nm_s_per_rad: 0.5 
   velocity_ki_nm_per_rad: 5.0
   speed_filter_hz: 150          # first-order filter on the windowed encoder speed
   speed_window_s: 0.006         # speed = counts over the last 6 ms (whole ticks, at least 1) / that time
-  watchdog_timeout_s: 0.1       # no setpoint for this long: ramp to zero and disable
+  watchdog_timeout_s: 0.1       # no setpoint for this long: ramp to zero and disable (holocart)
   stop_ramp_rad_s2: 200.0       # braking ramp of every controlled stop
-  stop_mode:                    # per fault class; ramp: brake along the stop ramp, then torque
-    estop: ramp                 #   off (stop category 1); coast: torque off at once (category 0)
-    command: ramp               # a setpoint out of range, another node sending this driver's ids
-    watchdog: ramp              # no setpoint for watchdog_timeout_s (then DISABLED, not FAULT)
-    loop: ramp                  # the driver's own loop stalled longer than its encoder can bridge
-    hardware: coast             # over-current, encoder loss: always coast (no control left)
+  # stop_mode: per fault class; ramp: brake along the stop ramp, then torque off (stop category
+  # 1); coast: torque off at once (category 0). A class left out takes the protocol's default,
+  # shown here for holocart; with drivers.protocol odrive every class coasts, as ODrive disarms.
+  #   estop: ramp                 # the e-stop
+  #   command: ramp               # a setpoint out of range, another node sending this driver's ids
+  #   watchdog: ramp              # no setpoint for watchdog_timeout_s (then DISABLED, not FAULT)
+  #   loop: ramp                  # the driver's own loop stalled longer than its encoder can bridge
+  #   hardware: coast             # over-current, encoder loss: always coast (no control left)
   # max_speed_rad_s: omitted -> controller.max_wheel_speed_rad_s; faster commands latch a range fault
   overcurrent_time_s: 1.0       # current held at the limit this long latches over-current
   encoder_loss_time_s: 0.2      # driven hard with no count change this long latches encoder loss
   feedback_rate_hz: 500
   heartbeat_rate_hz: 10
   auto_enable: false            # true: close the loop on the first setpoint
+  odrive:                       # drivers.protocol odrive only (see configs/mecanum4_odrive.yaml)
+    firmware: "0.6"             # "0.6" (ODrive Pro, S1, Micro: the 0.6.10 DBC) or "0.5" (ODrive v3.x)
+    heartbeat_ms: 100           # cyclic messages, <axis>.config.can.*_msg_rate_ms (0 = off)
+    encoder_ms: 10
+    iq_ms: 0
+    torques_ms: 0
+    error_ms: 0
+    temperature_ms: 0
+    bus_voltage_ms: 0
+    watchdog_timeout_s: 0.0     # 0 = off (ODrive's default); > 0: every frame to the node feeds it
+    startup_closed_loop: false  # startup_closed_loop_control
+    unit: motor_turns           # what Input_Vel / Pos_Estimate count: motor_turns or wheel_turns
+    serial_base: 0x3A0000000000 # serial number = serial_base + node id (address discovery)
+    calibration_s: 2.0          # how long a requested calibration runs
+    vel_ramp_rate: 1.0          # VEL_RAMP input mode, turns/s^2 (ODrive's default)
+    hw_version: [4, 4, 58]      # what Get_Version reports (ODrive Pro, 58 V)
+    estop_ramp: true            # the controller's e-stop: brake along stop_ramp_rad_s2, then Estop
 
 bus:
   interface: virtual            # any python-can interface: virtual, socketcan, pcan, slcan, ...
   channel: holocart             # e.g. vcan0 / can0 for socketcan
   bitrate: 1000000
   options: {}                   # extra keyword arguments for can.Bus(...)
+  # host_id_base: omitted -> the protocol's default: 0 (holocart.dbc's ids), 0x4C0 for odrive
   protocol:
     setpoints: packed           # packed: 2 wheels per frame; per_wheel: one frame per driver
     command_rate_hz: 50         # twist stream rate of `holocart twist` (and in the bus budget)

@@ -154,7 +154,7 @@ class WheelConfig(ConfigModel):
     radius_m: Annotated[float, Field(ge=0.005, le=2.0)]
     roller_angle_deg: float = 0.0
     inverted: bool = False
-    node_id: Annotated[int, Field(ge=1, le=127)]
+    node_id: Annotated[int, Field(ge=0, le=127)]   # which ids a protocol has is checked per protocol
     motor: MotorOverride = MotorOverride()
 
     @field_validator("roller_angle_deg")
@@ -215,6 +215,8 @@ class StopModes(ConfigModel):
     ramp: brake along `stop_ramp_rad_s2`, then take the torque off (a stop category 1);
     coast: take the torque off at once (category 0, what ODrive does on every error).
     A failed motor path (over-current, encoder loss) cannot brake under control: it always coasts.
+    A class left out takes its protocol's default (STOP_MODE_DEFAULTS): holocart's drivers ramp,
+    an emulated ODrive coasts, as the real one disarms on every error.
     """
 
     estop: Literal["ramp", "coast"] = "ramp"
@@ -224,10 +226,52 @@ class StopModes(ConfigModel):
     hardware: Literal["coast"] = "coast"           # over-current, encoder loss
 
 
+#: drivers.protocol -> the stop mode of every class the file leaves out (see StopModes)
+STOP_MODE_DEFAULTS: dict[str, dict[str, str]] = {
+    "holocart": {"estop": "ramp", "command": "ramp", "watchdog": "ramp", "loop": "ramp"},
+    "odrive": {"estop": "coast", "command": "coast", "watchdog": "coast", "loop": "coast"},
+}
+
+Period_ms = Annotated[int, Field(ge=0, le=65_535)]     # a cyclic message period in ms, 0 = off
+
+
+class OdriveConfig(ConfigModel):
+    """The emulated ODrive axes (drivers.protocol odrive), and what the controller expects of real
+    ones: the firmware line, the cyclic messages (`<axis>.config.can.*_msg_rate_ms`), the watchdog,
+    the unit the axis counts in and the serial numbers it reports."""
+
+    firmware: Literal["0.5", "0.6"] = "0.6"     # 0.6 = ODrive Pro / S1 / Micro (0.6.10 DBC); 0.5 = v3.x
+    heartbeat_ms: Period_ms = 100
+    encoder_ms: Period_ms = 10
+    iq_ms: Period_ms = 0
+    torques_ms: Period_ms = 0                   # 0.6 only (ros_odrive's /controller_status needs it)
+    error_ms: Period_ms = 0                     # 0.6: Get_Error; 0.5: motor, encoder, controller errors
+    temperature_ms: Period_ms = 0               # 0.6 only
+    bus_voltage_ms: Period_ms = 0
+    watchdog_timeout_s: Annotated[float, Field(ge=0.0, le=3600.0)] = 0.0   # 0 = off (ODrive's default)
+    startup_closed_loop: bool = False           # startup_closed_loop_control: armed at boot
+    unit: Literal["motor_turns", "wheel_turns"] = "motor_turns"   # what Input_Vel / Pos_Estimate count
+    serial_base: Annotated[int, Field(ge=0, le=(1 << 48) - 64)] = 0x3A0000000000  # serial = base + node id
+    calibration_s: Annotated[float, Field(ge=0.0, le=60.0)] = 2.0   # a requested calibration runs this long
+    vel_ramp_rate: Annotated[float, Field(gt=0.0, le=1e6)] = 1.0    # VEL_RAMP input mode, unit/s² (ODrive's default)
+    hw_version: tuple[Annotated[int, Field(ge=0, le=255)], Annotated[int, Field(ge=0, le=255)],
+                      Annotated[int, Field(ge=0, le=255)]] = (4, 4, 58)   # Get_Version: ODrive Pro 58 V
+    estop_ramp: bool = True   # the controller's e-stop: brake along drivers.stop_ramp_rad_s2, then Estop
+
+    @model_validator(mode="after")
+    def _firmware_frames(self) -> "OdriveConfig":
+        if self.firmware == "0.5":
+            for name in ("torques_ms", "temperature_ms"):
+                if getattr(self, name):
+                    raise FieldError((name,), "firmware 0.5 has no such message (Get_Torques and "
+                                              "Get_Temperature are 0.6 frames): must be 0")
+        return self
+
+
 class DriversConfig(ConfigModel):
     """Motor drivers (one per wheel): velocity loop, watchdog, fault thresholds, transmit rates."""
 
-    protocol: Literal["holocart"] = "holocart"   # the wire profile the drivers (and the controller) speak
+    protocol: Literal["holocart", "odrive"] = "holocart"   # the wire the drivers (and the controller) speak
     loop_rate_hz: Rate = 1000.0
     velocity_kp_nm_s_per_rad: Annotated[float, Field(ge=0.0, le=1000.0)] = 0.5
     velocity_ki_nm_per_rad: Annotated[float, Field(ge=0.0, le=100_000.0)] = 5.0
@@ -242,9 +286,32 @@ class DriversConfig(ConfigModel):
     feedback_rate_hz: Rate = 500.0
     heartbeat_rate_hz: Rate = 10.0
     auto_enable: bool = False
+    odrive: OdriveConfig = OdriveConfig()   # drivers.protocol odrive only
+
+    @model_validator(mode="before")
+    @classmethod
+    def _protocol_stop_modes(cls, data: Any) -> Any:
+        """Stop-mode classes the file leaves out take the protocol's defaults."""
+        if not isinstance(data, dict):
+            return data
+        proto = data.get("protocol", "holocart")
+        modes = data.get("stop_mode", {})
+        if proto in STOP_MODE_DEFAULTS and isinstance(modes, dict):
+            data = {**data, "stop_mode": {**STOP_MODE_DEFAULTS[proto], **modes}}
+        return data
 
 
 # --- bus -----------------------------------------------------------------------------------------
+
+#: the highest host id in holocart.dbc is OdomTwist 0x302: a base keeps every host id in 11 bits
+MAX_HOST_ID_BASE = 0x7FF - 0x302
+#: drivers.protocol -> where the host frames go when bus.host_id_base is not given. holocart: where
+#: holocart.dbc puts them. odrive: base 0x4C0, i.e. EStop 0x4C0, TwistCommand / ControllerCommand
+#: 0x5C0 / 0x5C1, ControllerState / OdomPose / OdomTwist 0x7C0..0x7C2: the blocks of ODrive node ids
+#: 38, 46 and 62, which robots numbering their axes from 0 do not reach, clear of the broadcast
+#: block 0x7E0..0x7FF. A robot using one of those node ids sets another base (`holocart check`
+#: and loading the config refuse a collision).
+HOST_ID_BASE_DEFAULT = {"holocart": 0, "odrive": 0x4C0}
 
 class ProtocolConfig(ConfigModel):
     """Wire-protocol choices (the frames themselves live in bus/holocart.dbc)."""
@@ -261,6 +328,9 @@ class BusConfig(ConfigModel):
     bitrate: Annotated[int, Field(ge=MIN_BITRATE, le=MAX_BITRATE)] = 1_000_000
     options: dict[str, Any] = Field(default_factory=dict)
     protocol: ProtocolConfig = ProtocolConfig()
+    #: the host frames (EStop, TwistCommand, ControllerCommand, ControllerState, OdomPose, OdomTwist)
+    #: move to base + their holocart.dbc id; None: the protocol's default (HOST_ID_BASE_DEFAULT)
+    host_id_base: Annotated[int, Field(ge=0, le=MAX_HOST_ID_BASE)] | None = None
 
     @field_validator("options")
     @classmethod
@@ -380,6 +450,11 @@ class RobotConfig(ConfigModel):
         return self
 
     @model_validator(mode="after")
+    def _node_ids(self) -> "RobotConfig":
+        check_node_ids(self.wheels, self.drivers.protocol)
+        return self
+
+    @model_validator(mode="after")
     def _plant_step(self) -> "RobotConfig":
         # the drivers sample the plant once per period: a longer step holds the wheel speeds
         # still over several driver ticks and the velocity loops go unstable
@@ -406,6 +481,12 @@ class RobotConfig(ConfigModel):
         return self
 
     # Derived values, computed on demand (configs are frozen, so callers may cache them).
+    @property
+    def host_id_base(self) -> int:
+        """Where the host frames are: bus.host_id_base, or the drivers protocol's default."""
+        b = self.bus.host_id_base
+        return HOST_ID_BASE_DEFAULT[self.drivers.protocol] if b is None else b
+
     def wheel_motor(self, i: int) -> MotorConfig:
         """The effective motor of wheel i: the shared section with the wheel's overrides."""
         over = self.wheels[i].motor.model_dump(exclude_none=True)
@@ -435,6 +516,27 @@ class _GeometryError(FieldError):
     """A geometry rule failed; `loc` points at the offending field."""
 
 
+#: ODrive CAN Simple node ids (0x3F is the broadcast / unaddressed node)
+ODRIVE_NODE_IDS = range(0, 0x3F)
+
+
+def check_node_ids(wheels: list[WheelConfig], protocol: str) -> None:
+    """Every wheel's node id must have frames in the drivers' protocol: holocart.dbc's per-node
+    frames (1..8), ODrive's 0..62."""
+    if protocol == "odrive":
+        for i, w in enumerate(wheels):
+            if w.node_id not in ODRIVE_NODE_IDS:
+                raise _GeometryError(("wheels", i, "node_id"),
+                                     f"node id {w.node_id} is not an ODrive node id (0..62; 63 is the broadcast id)")
+        return
+    known = node_ids()
+    for i, w in enumerate(wheels):
+        if w.node_id not in known:
+            raise _GeometryError(("wheels", i, "node_id"),
+                                 f"node id {w.node_id} has no frames in bus/holocart.dbc "
+                                 f"(defined: {known[0]}..{known[-1]})")
+
+
 def check_geometry(wheels: list[WheelConfig]) -> None:
     """Reject layouts that cannot drive every body twist, with the reason (model.md, ch. 4)."""
     n = len(wheels)
@@ -452,12 +554,6 @@ def check_geometry(wheels: list[WheelConfig]) -> None:
                                  f"duplicate CAN node id {w.node_id} (also wheels[{seen_ids[w.node_id]}])")
         seen_ids[w.node_id] = i
 
-    known = node_ids()
-    for i, w in enumerate(wheels):
-        if w.node_id not in known:
-            raise _GeometryError(("wheels", i, "node_id"),
-                                 f"node id {w.node_id} has no frames in bus/holocart.dbc "
-                                 f"(defined: {known[0]}..{known[-1]})")
     axes = [(math.cos(w.beta_rad + w.delta_rad), math.sin(w.beta_rad + w.delta_rad)) for w in wheels]
     if all(abs(axes[0][0] * a[1] - axes[0][1] * a[0]) < 1e-9 for a in axes[1:]):
         raise _GeometryError(("wheels",), "all roller axes are parallel: no wheel can push across them")
@@ -898,8 +994,21 @@ def load_robot(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) ->
     if overrides:
         data, changed = parse_overrides(data, overrides, str(path))
     cfg = validate(RobotConfig, data, str(path), text, changed)
+    _check_ids(cfg, str(path), text, changed)
     _check_budget(cfg, str(path), text)
     return cfg
+
+
+def _check_ids(cfg: RobotConfig, source: str, text: str, changed: dict[tuple, str]) -> None:
+    """Reject a config in which two parties claim one CAN id (bus/idmap.py lists who claims what):
+    a host frame inside a driver's frames or an ODrive node's block, or in a reserved range."""
+    from holocart.bus.idmap import id_map
+
+    clash = id_map(cfg).collisions
+    if clash:
+        c = clash[0]
+        loc = c.loc
+        raise ConfigError(f"{where_is(loc, source, text, changed)}: {format_loc(loc)}: {c.text}")
 
 
 def _check_budget(cfg: RobotConfig, source: str, text: str) -> None:

@@ -251,6 +251,7 @@ class MotionController(Node):
             self._pending.clear()
         self._tw_new = False
         self._enter_fault(_F_ESTOP, self._rx_now)
+        self.client.on_estop(self._rx_now)
 
     def on_id_clash(self, frame_id: int) -> None:
         """Another node sends one of our frames: FAULT, and stop the drivers, whose setpoints can

@@ -11,7 +11,28 @@ only at the port.
 Events (called by the wire profile from the receive handler, "the CAN interrupt"):
 `enable`, `disable`, `clear_errors`, `quick_stop`, `estop`, `setpoint(speed, torque, limit)`,
 `feed_watchdog`, and `on_id_clash` (from the node base). Their effect follows the transition
-table of the lifecycle module.
+table of the lifecycle module. Settings a profile may change at run time (protocol-free; what a
+drive's own configuration commands do, e.g. ODrive's Set_Controller_Mode, Set_Limits,
+Set_Vel_Gains):
+
+- `set_control_mode(VELOCITY | TORQUE)`: the velocity PI (the default), or torque control: the
+  commanded torque is the setpoint torque, limited so that the wheel does not pass the velocity
+  limit (the torque the PI's Kp would apply at the limit, as ODrive's torque-mode velocity
+  limit), and clamped to the torque limit. Switching restarts the PI's integrator.
+- `set_input_ramp(rate)`: the velocity target moves towards each new setpoint at `rate` rad/s²
+  (a velocity ramp input, ODrive's VEL_RAMP), from the speed the wheel had when the loop closed;
+  None: the setpoint is the target at once (passthrough, the default).
+- `setpoint_clamped(speed, torque)`: a setpoint whose speed is clamped to the velocity limit
+  instead of faulting (ODrive's `enable_vel_limit`); `torque_setpoint(torque)` sets only the
+  torque (the feed-forward in velocity control, the command in torque control).
+- `set_limits(speed, current)`: the velocity limit (rad/s; clamped setpoints, torque control)
+  and the current limit (A, at most the motor's `current_limit_a`: the PI's and torque control's
+  clamp; the over-current monitor keeps the motor's limit).
+- `set_gains(kp, ki)`: the velocity PI's gains (N·m·s/rad, N·m/rad at the wheel).
+- `set_watchdog_timeout(s)`: 0 switches the watchdog off.
+- `reboot()`: back to the state after power-up (DISABLED, no errors, the config's settings, the
+  position counting from 0 again), as a drive that restarts.
+- `clash_faults`: False makes an id clash a counted event only (a drive that does not check).
 
 - FAULT is left only by CLEAR_ERRORS (→ DISABLED, every error flag cleared); ENABLE there is
   refused (counted in `refused_commands`). In DISABLED the commanded current is 0; in FAULT it
@@ -79,7 +100,7 @@ from holocart.firmware.runtime.port import MotorPort
 
 log = logging.getLogger(__name__)
 
-__all__ = ["MotorDriver", "DriverTelemetry", "GAP_SPEED_MARGIN", "MAX_DT_PERIODS", "OVERCURRENT_FRACTION",
+__all__ = ["MotorDriver", "DriverTelemetry", "VELOCITY", "TORQUE", "GAP_SPEED_MARGIN", "MAX_DT_PERIODS", "OVERCURRENT_FRACTION",
            "DRIVEN_HARD_FRACTION", "CURRENT_SHORTFALL_FRACTION", "STOP_HOLD_MAX_S", "STOP_SETTLE_S",
            "INTEGRATOR_BLEED_S"]
 
@@ -92,6 +113,8 @@ GAP_SPEED_MARGIN = 1.5
 MAX_DT_PERIODS = 4.0
 
 _ENABLED, _DISABLED, _FAULT = DriverState.ENABLED, DriverState.DISABLED, DriverState.FAULT
+#: control modes (set_control_mode)
+VELOCITY, TORQUE = "velocity", "torque"
 # the flags as plain ints: the error word is an int on the hot path
 _WD = int(DriverError.WATCHDOG)
 _NOT_WD = ~_WD
@@ -151,12 +174,16 @@ class MotorDriver(Node):
         self.counts_per_rev = int(motor.counts_per_wheel_rev)
         self.current_limit_a = float(motor.current_limit_a)
         nm_per_a = motor.torque_constant_nm_per_a * motor.gear_ratio * motor.gear_efficiency
+        self._nm_per_a = nm_per_a
         self._a_per_nm = 1.0 / nm_per_a
+        self.motor_current_limit_a = self.current_limit_a      # the hardware's: set_limits stays below
         self.torque_limit_nm = self.current_limit_a * nm_per_a
         self.period_s = 1.0 / d.loop_rate_hz
         self._max_dt = MAX_DT_PERIODS * self.period_s
         self.max_speed_rad_s = float(d.max_speed_rad_s if d.max_speed_rad_s is not None
                                      else cfg.controller.max_wheel_speed_rad_s)
+        #: the velocity limit of clamped setpoints and torque control (set_limits)
+        self.vel_limit_rad_s = self.max_speed_rad_s
         window = max(1, round(float(d.speed_window_s) * float(d.loop_rate_hz)))
         self.estimator = SpeedEstimator(int(port.counter_bits), self.counts_per_rev, self._sign, window,
                                         float(d.speed_filter_hz), self.period_s, int(port.encoder_count()))
@@ -184,6 +211,14 @@ class MotorDriver(Node):
         self._wd_ramps = modes.watchdog == "ramp"
         self._auto_enable = bool(d.auto_enable)
         self._auto_armed = self._auto_enable
+        self._cfg_gains = (float(d.velocity_kp_nm_s_per_rad), float(d.velocity_ki_nm_per_rad))
+        self._cfg_watchdog_s = float(d.watchdog_timeout_s)
+        self.control_mode = VELOCITY
+        self._torque_mode = False
+        self._input_ramp: float | None = None   # rad/s², or None: passthrough
+        self._ramp_t = 0.0                      # the ramped velocity target
+        #: an id clash latches a command-class fault (False: only counted)
+        self.clash_faults = True
 
         # --- run-time state (plain floats and ints) ----------------------------------------------
         self._state = _DISABLED
@@ -237,6 +272,81 @@ class MotorDriver(Node):
         if self._state == _DISABLED and self._auto_armed:
             self._enable(now)
 
+    def setpoint_clamped(self, speed: float, torque: float) -> None:
+        """A setpoint whose speed beyond the velocity limit is clamped to it (not a fault); a
+        non-finite speed or torque is a command fault (nothing to clamp it to)."""
+        lim = self.vel_limit_rad_s
+        if speed > lim:
+            speed = lim
+        elif speed < -lim:
+            speed = -lim
+        self.setpoint(speed, torque, math.inf)
+
+    def torque_setpoint(self, torque: float) -> None:
+        """Only the torque (N·m at the wheel): feed-forward in velocity control, the command in
+        torque control. Not finite: a command fault."""
+        if not math.isfinite(torque):
+            self.range_faults += 1
+            self._latch(DriverError.COMMAND_RANGE, self._now)
+            return
+        self._cmd_torque = torque
+
+    def set_control_mode(self, mode: str) -> None:
+        """VELOCITY (the PI) or TORQUE (the setpoint torque, velocity-limited); ValueError else."""
+        if mode not in (VELOCITY, TORQUE):
+            raise ValueError(f"control mode {mode!r}: {VELOCITY} or {TORQUE}")
+        if mode != self.control_mode:
+            self.control_mode = mode
+            self._torque_mode = mode == TORQUE
+            self.pi.reset()
+            self._ramp_t = self.estimator.speed
+
+    def set_input_ramp(self, rate_rad_s2: float | None) -> None:
+        """Velocity ramp input at this rate (rad/s², > 0), or None for passthrough."""
+        if rate_rad_s2 is not None and not (rate_rad_s2 > 0.0 and math.isfinite(rate_rad_s2)):
+            raise ValueError(f"input ramp {rate_rad_s2!r}: must be a finite rate > 0, or None")
+        if rate_rad_s2 is not None and self._input_ramp is None:
+            self._ramp_t = self._target if self._state == _ENABLED else self.estimator.speed
+        self._input_ramp = rate_rad_s2
+
+    def set_limits(self, speed_rad_s: float, current_a: float) -> None:
+        """The velocity limit (rad/s) and the current limit (A, clamped to the motor's); values
+        that are not finite and > 0 are refused (ValueError), nothing changes."""
+        if not (speed_rad_s > 0.0 and math.isfinite(speed_rad_s) and current_a > 0.0 and math.isfinite(current_a)):
+            raise ValueError(f"limits {speed_rad_s!r} rad/s, {current_a!r} A: must be finite and > 0")
+        self.vel_limit_rad_s = float(speed_rad_s)
+        self.current_limit_a = min(float(current_a), self.motor_current_limit_a)
+        self.torque_limit_nm = self.current_limit_a * self._nm_per_a
+        self.pi.limit_nm = self.torque_limit_nm
+
+    def set_gains(self, kp: float, ki: float) -> None:
+        """The velocity PI's gains (wheel N·m·s/rad, N·m/rad); finite and >= 0, else ValueError."""
+        if not (kp >= 0.0 and ki >= 0.0 and math.isfinite(kp) and math.isfinite(ki)):
+            raise ValueError(f"gains {kp!r}, {ki!r}: must be finite and >= 0")
+        self.pi.kp = float(kp)
+        self.pi.ki = float(ki)
+
+    def set_watchdog_timeout(self, timeout_s: float) -> None:
+        """The watchdog's timeout (s); 0 switches it off."""
+        self.watchdog.set_timeout(timeout_s)
+
+    def reboot(self) -> None:
+        """Back to the state after power-up: DISABLED without errors, the config's settings
+        (velocity control, passthrough, limits, gains, watchdog), the position counting from 0."""
+        self._disable()
+        self._error = 0
+        self.monitors.reset()
+        self._auto_armed = self._auto_enable
+        self.control_mode, self._torque_mode, self._input_ramp = VELOCITY, False, None
+        self.vel_limit_rad_s = self.max_speed_rad_s
+        self.current_limit_a = self.motor_current_limit_a
+        self.torque_limit_nm = self.pi.limit_nm = self.current_limit_a * self._nm_per_a
+        self.pi.kp, self.pi.ki = self._cfg_gains
+        self.watchdog.set_timeout(self._cfg_watchdog_s)
+        self.estimator.count = 0
+        self._cmd_time = -math.inf
+        log.info("%s: rebooted", self.name)
+
     def enable(self) -> bool:
         """ENABLE: close the loop; False (counted) in FAULT."""
         self._auto_armed = self._auto_enable
@@ -274,7 +384,8 @@ class MotorDriver(Node):
 
     def on_id_clash(self, frame_id: int) -> None:
         """Another node sends this driver's own frames (e.g. a second driver with our node id)."""
-        self._latch(DriverError.ID_CLASH, self._now)
+        if self.clash_faults:
+            self._latch(DriverError.ID_CLASH, self._now)
 
     # ============================================================================================
     # transitions
@@ -293,6 +404,7 @@ class MotorDriver(Node):
             self.pi.reset()
             self._braking = False
             self.monitors.reset()
+            self._ramp_t = self.estimator.speed
             if now - self._cmd_time > self.watchdog.timeout_s:  # a stale setpoint is no setpoint
                 self._cmd_speed = self._cmd_torque = 0.0
         self._error &= _NOT_WD
@@ -408,8 +520,26 @@ class MotorDriver(Node):
                             self._state = next_state(state, DriverEvent.STOPPED)
                             self._disable()
                             state = _DISABLED
+            elif self._torque_mode:   # torque control: no PI; the velocity limit bounds the torque
+                run_loop = False
+                tq = self._cmd_torque
+                kp = self.pi.kp
+                lim = self.vel_limit_rad_s
+                hi = (lim - est.speed) * kp
+                lo = (-lim - est.speed) * kp
+                tq = hi if tq > hi else lo if tq < lo else tq
+                tl = self.torque_limit_nm
+                tq = tl if tq > tl else -tl if tq < -tl else tq
+                i_cmd = tq * self._a_per_nm
+                self._target = t = est.speed
             else:
                 t = self._cmd_speed
+                rate = self._input_ramp
+                if rate is not None:      # velocity ramp input: the target follows at `rate`
+                    r = self._ramp_t
+                    step = rate * dt
+                    r = t if abs(t - r) <= step else r + (step if t > r else -step)
+                    self._ramp_t = t = r
                 ff = self._cmd_torque
                 self._target = t
             if run_loop:
@@ -425,7 +555,7 @@ class MotorDriver(Node):
         # setpoint interval; one tick for a stop ramp or a lone setpoint)
         span = self.period_s
         sp_dt = self._sp_dt
-        if span < sp_dt <= self.watchdog.timeout_s and not self._braking:
+        if span < sp_dt <= self.watchdog.timeout_s and not self._braking and self._input_ramp is None:
             span = sp_dt
         est.follow(closed, t, now, span)
 

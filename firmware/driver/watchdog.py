@@ -1,4 +1,5 @@
-"""The driver's CAN watchdog: fed by what the wire profile says feeds it, checked once per tick."""
+"""The driver's CAN watchdog: fed by what the wire profile says feeds it, checked once per tick.
+A timeout of 0 switches it off (ODrive's default), as `set_timeout(0)` does at run time."""
 
 from __future__ import annotations
 
@@ -14,8 +15,18 @@ class Watchdog:
     __slots__ = ("timeout_s", "fed_s")
 
     def __init__(self, timeout_s: float):
-        self.timeout_s = float(timeout_s)
+        self.timeout_s = math.inf
         self.fed_s = -math.inf
+        self.set_timeout(timeout_s)
+
+    def set_timeout(self, timeout_s: float) -> None:
+        """The new timeout (s); 0 (or less) switches the watchdog off: it never expires."""
+        t = float(timeout_s)
+        self.timeout_s = t if t > 0.0 else math.inf
+
+    @property
+    def enabled(self) -> bool:
+        return self.timeout_s != math.inf
 
     def feed(self, now: float) -> None:
         self.fed_s = now

@@ -14,14 +14,16 @@ from holocart.firmware.profiles.base import DriverClient, DriverWire, HostWire
 from holocart.firmware.profiles.holocart.client import HolocartDriverClient
 from holocart.firmware.profiles.holocart.driver import HolocartDriverWire
 from holocart.firmware.profiles.holocart.host import HolocartHostWire
+from holocart.firmware.profiles.odrive.client import OdriveDriverClient
+from holocart.firmware.profiles.odrive.driver import OdriveDriverWire
 
 __all__ = ["DRIVER_WIRES", "DRIVER_CLIENTS", "driver_wire", "driver_client", "host_wire",
            "DriverWire", "DriverClient", "HostWire"]
 
 #: drivers.protocol -> the emulated driver's profile
-DRIVER_WIRES: dict[str, type[DriverWire]] = {"holocart": HolocartDriverWire}
+DRIVER_WIRES: dict[str, type[DriverWire]] = {"holocart": HolocartDriverWire, "odrive": OdriveDriverWire}
 #: drivers.protocol -> the controller's client for such drivers
-DRIVER_CLIENTS: dict[str, type[DriverClient]] = {"holocart": HolocartDriverClient}
+DRIVER_CLIENTS: dict[str, type[DriverClient]] = {"holocart": HolocartDriverClient, "odrive": OdriveDriverClient}
 
 
 def driver_wire(cfg: RobotConfig) -> type[DriverWire]:
@@ -33,5 +35,6 @@ def driver_client(cfg: RobotConfig) -> type[DriverClient]:
 
 
 def host_wire(cfg: RobotConfig) -> type[HostWire]:
-    """The controller's host frames (twist, commands, e-stop, state, odometry): holocart's own."""
+    """The controller's host frames (twist, commands, e-stop, state, odometry): holocart's own,
+    at `bus.host_id_base` (bus/hostframes.py), whatever the drivers speak."""
     return HolocartHostWire

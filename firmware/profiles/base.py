@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Protocol
 
+import can
+
 from holocart.bus.codec import Protocol as Codecs
 from holocart.firmware.config import RobotConfig
 from holocart.firmware.controller.lifecycle import DriverCommand
@@ -50,6 +52,20 @@ class DriverClient(Protocol):
 
     def send_commands(self, commands: list[DriverCommand], now: float) -> None:
         """Tell every driver these lifecycle commands, in order."""
+
+    def on_estop(self, now: float) -> None:
+        """The controller latched an e-stop (inside the receive handler): drivers that do not hear
+        the host's EStop frame themselves must be stopped by the client."""
+
+    @staticmethod
+    def frame_ids(cfg: RobotConfig, what: str, slot: int) -> tuple[int, ...]:
+        """The ids of one wheel's frames of a kind ("setpoint", "feedback", "heartbeat"), for
+        scenarios that name frames by what they carry."""
+
+    @staticmethod
+    def setpoint_messages(cfg: RobotConfig, slots: list[int], speed_rad_s: float) -> list[can.Message]:
+        """The frames a rogue node sends to command `speed_rad_s` (and no torque) to these wheels
+        (every wheel slot a frame carries gets the speed), in id order."""
 
 
 class HostWire(Protocol):

@@ -45,6 +45,10 @@ class Node:
 
     #: frame id -> handler(values_tuple, timestamp); filled by the node's wire profile
     handlers: dict[int, Callable[[tuple, float], None]]
+    #: frame id -> handler(message) for ids whose frames the profile reads itself: remote frames
+    #: and data frames of any length (ODrive's requests and lenient commands). Only for ids
+    #: without a decoded handler; 29-bit, error and FD frames never reach them.
+    raw_handlers: dict[int, Callable[[can.Message], None]]
 
     def __init__(self, name: str, bus: can.BusABC, proto: Protocol):
         """proto: the codecs of the frames this node's profile speaks (what it decodes, and what
@@ -54,6 +58,7 @@ class Node:
         self.proto = proto
         self._codec_by_id = self.proto.by_id
         self.handlers = {}
+        self.raw_handlers = {}
         self.periodic: list[Periodic] = []
         self.rx_frames = 0
         self.rx_ignored = 0
@@ -90,6 +95,14 @@ class Node:
         aid = msg.arbitration_id
         handler = self.handlers.get(aid)
         if handler is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
+            raw = self.raw_handlers.get(aid) if self.raw_handlers else None
+            if raw is not None and not (msg.is_extended_id or msg.is_error_frame or msg.is_fd):
+                try:
+                    raw(msg)
+                except Exception:  # as for decoded handlers: counted, never raised
+                    self.rejected["handler_error"] += 1
+                    log.exception("%s: handler for 0x%03x failed", self.name, aid)
+                return
             if aid in self.tx_ids and not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame):
                 self.id_clashes += 1   # another node sends with our id: report, as CAN devices do
                 self.on_id_clash(aid)
@@ -134,7 +147,7 @@ class Node:
         Filtered frames never reach `on_frame`, so they count neither in `rx_frames` nor in
         `rx_ignored` / `rejected`.
         """
-        ids = set(self.handlers) | set(self.tx_ids)
+        ids = set(self.handlers) | set(self.raw_handlers) | set(self.tx_ids)
         return [CanFilter(can_id=i, can_mask=0x7FF, extended=False) for i in sorted(ids)]
 
     # --- transmit side ----------------------------------------------------------------------------

@@ -181,7 +181,7 @@ class Bench:
         n = len(cfg.wheels)
         self.drivers = [MotorDriver(cfg, i, self._node_bus(f"driver{i}"), self.plant.ports[i]) for i in range(n)]
         self.controller = MotionController(cfg, self._node_bus("controller"))
-        self.host = ScenarioHost(scenario, self._node_bus("host"), cfg.bus.protocol.command_rate_hz)
+        self.host = ScenarioHost(scenario, self._node_bus("host"), cfg.bus.protocol.command_rate_hz, cfg)
         self.tap = WireTap(self._open("tap"), cfg.bus.bitrate)
         # a rogue node of its own (its own transceiver, no filters) for `inject` events
         self.rogue = self._open("rogue") if any(e.do == "inject" for e in scenario.events) else None

@@ -13,24 +13,27 @@ import logging
 
 import can
 
-from holocart.bus.codec import protocol
+from holocart.bus.hostframes import host_protocol
 from holocart.sim.bench.scenario import Scenario
 
 log = logging.getLogger(__name__)
 
 
 class TwistSender:
-    """Encodes twist, e-stop and controller commands; shared by the bench host and `holocart twist`."""
+    """Encodes twist, e-stop and controller commands; shared by the bench host and `holocart twist`.
+    The host frames are where the robot config puts them (`bus.host_id_base`, default: where its
+    drivers protocol wants them); without a config, at holocart.dbc's ids."""
 
-    def __init__(self, bus: can.BusABC):
+    def __init__(self, bus: can.BusABC, cfg=None):
         self.bus = bus
-        p = protocol()
+        p = host_protocol(0 if cfg is None else cfg.host_id_base)
         self.twist = p["TwistCommand"]
         self.ctrl = p["ControllerCommand"]
         self.estop_codec = p["EStop"]
         self.frame_values = {"body": p.value("TwistCommand", "frame", "BODY"),
                              "field": p.value("TwistCommand", "frame", "FIELD")}
         self.commands = {c: p.value("ControllerCommand", "command", c) for c in ("ENABLE", "DISABLE", "RESET")}
+        self.protocol = p
         self.seq = 0
         self.sent = 0
         self.errors = 0
@@ -62,15 +65,15 @@ class TwistSender:
 class ScenarioHost:
     """Plays a scenario: enable at t=0, then each phase's twist stream at the command rate."""
 
-    def __init__(self, scenario: Scenario, bus: can.BusABC, command_rate_hz: float):
+    def __init__(self, scenario: Scenario, bus: can.BusABC, command_rate_hz: float, cfg=None):
         self.scenario = scenario
-        self.sender = TwistSender(bus)
+        self.sender = TwistSender(bus, cfg)
         self.period_s = 1.0 / command_rate_hz
         self.phases = scenario.phase_times()
         self.index = 0
         self.started = False
         self.next_twist_s = 0.0
-        p = protocol()
+        p = self.sender.protocol
         self._state = p["ControllerState"]
         self._state_index = self._state.signal_names.index("state")
         self.state_names = p.choices("ControllerState", "state")

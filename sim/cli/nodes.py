@@ -222,9 +222,11 @@ def _host_choice(args, name: str):
     from holocart.firmware.config import BusConfig
 
     cfg_bus, rate = BusConfig(), BusConfig().protocol.command_rate_hz
+    args.robot = None
     if args.config:
         cfg = load_robot(args.config)
         cfg_bus, rate = cfg.bus, cfg.bus.protocol.command_rate_hz
+        args.robot = cfg    # the host frames go where the robot puts them (bus.host_id_base)
     if not args.bus and not args.config:
         from holocart.bus.factory import python_can_config
 
@@ -288,7 +290,7 @@ class twist:
             rate = args.rate
         bus = _open_host(choice, args, "twist")
         try:
-            s = TwistSender(bus)
+            s = TwistSender(bus, args.robot)
             clock = RealClock(spin_s=0.0)
             if not args.no_enable:
                 s.command("ENABLE")
@@ -331,7 +333,7 @@ class estop:
         choice, _ = _host_choice(args, "estop")
         bus = _open_host(choice, args, "estop")
         try:
-            s = TwistSender(bus)
+            s = TwistSender(bus, args.robot)
             s.estop()
             return 0 if s.errors == 0 else 1
         finally:
@@ -353,7 +355,7 @@ class reset:
         choice, _ = _host_choice(args, "reset")
         bus = _open_host(choice, args, "reset")
         try:
-            s = TwistSender(bus)
+            s = TwistSender(bus, args.robot)
             s.command("RESET")
             if args.enable:
                 s.command("ENABLE")

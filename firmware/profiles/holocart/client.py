@@ -13,7 +13,10 @@ import math
 from functools import partial
 from typing import TYPE_CHECKING
 
-from holocart.bus.codec import Protocol, protocol
+import can
+
+from holocart.bus.codec import Protocol
+from holocart.bus.hostframes import holocart_protocol
 from holocart.firmware.config import RobotConfig
 from holocart.firmware.controller.lifecycle import DriverCommand
 from holocart.firmware.driver.lifecycle import DriverState
@@ -30,7 +33,33 @@ class HolocartDriverClient:
 
     @staticmethod
     def protocol(cfg: RobotConfig) -> Protocol:
-        return protocol()
+        return holocart_protocol(cfg.host_id_base)
+
+    @staticmethod
+    def frame_ids(cfg: RobotConfig, what: str, slot: int) -> tuple[int, ...]:
+        """setpoint: the packed group or per-wheel frame carrying the slot; feedback, heartbeat:
+        DriverFeedback_<node>, DriverHeartbeat_<node>."""
+        p = holocart_protocol(cfg.host_id_base)
+        node = cfg.wheels[slot].node_id
+        if what == "setpoint":
+            if cfg.bus.protocol.setpoints == "packed":
+                return tuple(c.frame_id for c in p.kind("WheelSetpoints") if f"speed_{slot}" in c.signal_names)
+            return (p.node("WheelSetpoint", node).frame_id,)
+        kind = {"feedback": "DriverFeedback", "heartbeat": "DriverHeartbeat"}[what]
+        return (p.node(kind, node).frame_id,)
+
+    @staticmethod
+    def setpoint_messages(cfg: RobotConfig, slots: list[int], speed_rad_s: float) -> list[can.Message]:
+        """The setpoint frames carrying these slots, every speed in them `speed_rad_s`, every torque 0."""
+        p = holocart_protocol(cfg.host_id_base)
+        ids = sorted({i for s in slots for i in HolocartDriverClient.frame_ids(cfg, "setpoint", s)})
+        out = []
+        for fid in ids:
+            c = p.by_id(fid)
+            assert c is not None
+            vals = [speed_rad_s if n.startswith("speed") else 0.0 for n in c.signal_names]
+            out.append(c.message_seq(vals))
+        return out
 
     def __init__(self, ctl: MotionController, cfg: RobotConfig):
         self.ctl = ctl
@@ -147,6 +176,9 @@ class HolocartDriverClient:
             if not send(c, vals, now):
                 ok = False
         return ok
+
+    def on_estop(self, now: float) -> None:
+        """Nothing to do: holocart's drivers hear the EStop frame themselves."""
 
     def send_commands(self, commands: list[DriverCommand], now: float) -> None:
         """DriverCommand(ALL, ...) for each, in order."""

@@ -14,7 +14,8 @@ from functools import partial
 from operator import itemgetter
 from typing import TYPE_CHECKING
 
-from holocart.bus.codec import Protocol, protocol
+from holocart.bus.codec import Protocol
+from holocart.bus.hostframes import holocart_protocol
 from holocart.firmware.config import RobotConfig
 from holocart.firmware.driver.lifecycle import DriverError, DriverState
 from holocart.firmware.errors import ProtocolError
@@ -44,7 +45,7 @@ class HolocartDriverWire:
 
     @staticmethod
     def protocol(cfg: RobotConfig) -> Protocol:
-        return protocol()
+        return holocart_protocol(cfg.host_id_base)
 
     def __init__(self, driver: MotorDriver, cfg: RobotConfig, slot: int):
         self.driver = driver

@@ -13,7 +13,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from holocart.bus.codec import Protocol, protocol
+from holocart.bus.codec import Protocol
+from holocart.bus.hostframes import holocart_protocol
 from holocart.firmware.config import RobotConfig
 from holocart.firmware.controller.lifecycle import ControllerEvent, ControllerFault, ControllerState
 from holocart.firmware.errors import ProtocolError
@@ -33,7 +34,7 @@ class HolocartHostWire:
 
     @staticmethod
     def protocol(cfg: RobotConfig) -> Protocol:
-        return protocol()
+        return holocart_protocol(cfg.host_id_base)
 
     def __init__(self, ctl: MotionController, cfg: RobotConfig):
         self.ctl = ctl
