@@ -3,13 +3,14 @@
 # ramp): the robot stops within centimetres instead of coasting for metres; the controller sees
 # the driver errors and latches FAULT.
 name: rogue_setpoint
-description: a 40 rad/s setpoint frame to every packed group at 2 s while driving at 0.8 m/s
+description: 40 rad/s setpoint frames for wheels 0-2 at 2 s while driving at 0.8 m/s
 phases:
   - {name: drive, for_s: 4.0, twist: [0.8, 0.0, 0.0]}
 events:
-  # WheelSetpoints_0 / _1 (0x010 / 0x011): speed 40 rad/s (raw 20000 = 0x4E20) on both slots
-  - {at_s: 2.0, do: inject, frame_id: 0x010, data: "204e0000204e0000"}
-  - {at_s: 2.0, do: inject, frame_id: 0x011, data: "204e0000204e0000"}
+  # the setpoint frames of wheels 0-2 with 40 rad/s in every wheel slot they carry: on holocart's
+  # packed wire WheelSetpoints_0 / _1 (0x010 / 0x011, raw 20000 = 0x4E20 on both slots:
+  # "204e0000204e0000"), every wheel of a 4-wheel robot; on ODrive a Set_Input_Vel per axis
+  - {at_s: 2.0, do: inject, setpoint_rad_s: 40.0, wheels: [0, 1, 2]}
 expect:
   - {name: the controller latches the driver errors, at_s: 2.1, controller_state: FAULT}
   - {name: every wheel stops under control, wheels_stopped_within_ms: 600, after: 0}

@@ -31,7 +31,8 @@ from holocart.firmware.runtime.clock import RealClock, SimClock
 from holocart.firmware.runtime.realtime import RealtimeOptions, policy
 from holocart.firmware.runtime.scheduler import Scheduler
 from holocart.sim.bench.host import ScenarioHost
-from holocart.sim.bench.scenario import Scenario, wheel_slot
+from holocart.firmware.profiles import driver_client
+from holocart.sim.bench.scenario import Scenario, event_slots, wheel_slot
 from holocart.sim.plant.plant import Plant
 
 log = logging.getLogger(__name__)
@@ -236,9 +237,9 @@ class Bench:
         until = None if ev.for_s is None else now + ev.for_s
         if d in BUS_FAULTS:
             # the rule goes on every transceiver: each node's sends of the named ids are hit
+            ids = self._event_ids(ev)
             for inj in self.injectors:
-                inj.add(d, ids=set(ev.ids) if ev.ids else None, probability=ev.probability,
-                        delay_s=ev.delay_s, start=now, end=until)
+                inj.add(d, ids=ids, probability=ev.probability, delay_s=ev.delay_s, start=now, end=until)
         elif d == "driver_silent":
             self.silent.add(self._wheel_slot(ev.wheel))
             self.plant.set_motor_power(self._wheel_slot(ev.wheel), False)
@@ -255,11 +256,28 @@ class Bench:
         elif d in ("reset", "enable", "disable"):
             self.host.sender.command(d.upper(), now)
         elif d == "inject":
-            msg = can.Message(arbitration_id=ev.frame_id, data=ev.payload, is_extended_id=False)
-            self._inject(msg)
-            if ev.period_s is not None:
-                end = math.inf if until is None else until
-                self._streams.append([now + ev.period_s, ev.period_s, end, msg])
+            if ev.setpoint_rad_s is not None:   # setpoint frames in the robot's protocol
+                msgs = driver_client(self.cfg).setpoint_messages(self.cfg, event_slots(ev, self.cfg), ev.setpoint_rad_s)
+            else:
+                assert ev.frame_id is not None
+                msgs = [can.Message(arbitration_id=ev.frame_id, data=ev.payload, is_extended_id=False)]
+            for msg in msgs:
+                self._inject(msg)
+                if ev.period_s is not None:
+                    end = math.inf if until is None else until
+                    self._streams.append([now + ev.period_s, ev.period_s, end, msg])
+
+    def _event_ids(self, ev) -> set[int] | None:
+        """The ids a bus fault acts on: `ids`, and the robot's ids of `frames` of `wheels`
+        (None: every id)."""
+        if not ev.ids and not ev.frames:
+            return None
+        ids = set(ev.ids or ())
+        client = driver_client(self.cfg)
+        for what in ev.frames or ():
+            for slot in event_slots(ev, self.cfg):
+                ids.update(client.frame_ids(self.cfg, what, slot))
+        return ids
 
     def _inject(self, msg: can.Message) -> None:
         assert self.rogue is not None   # (made when the scenario has inject events)

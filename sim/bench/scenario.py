@@ -43,6 +43,8 @@ class Phase(ConfigModel):
 
 
 WheelRef = Union[int, str]
+#: frames a scenario names by what they carry; the robot's drivers protocol says which ids they are
+FRAME_KINDS = ("setpoint", "feedback", "heartbeat")
 
 
 class Event(ConfigModel):
@@ -54,6 +56,10 @@ class Event(ConfigModel):
                 "enable", "disable", "inject"]
     for_s: Span | None = None
     ids: list[Annotated[int, Field(ge=0, le=0x7FF)]] | None = Field(default=None, max_length=2048)
+    #: frames by what they carry (setpoint, feedback, heartbeat) of `wheels` (default: every
+    #: wheel), whatever ids the robot's drivers protocol gives them; joined with `ids`
+    frames: list[Literal["setpoint", "feedback", "heartbeat"]] | None = Field(default=None, max_length=3)
+    wheels: list[WheelRef] | None = Field(default=None, min_length=1, max_length=64)
     probability: Annotated[float, Field(ge=0, le=1)] = 1.0
     delay_s: Annotated[float, Field(ge=0.0, le=10.0)] = 0.0
     wheel: WheelRef | None = None
@@ -61,6 +67,7 @@ class Event(ConfigModel):
     frame_id: Annotated[int, Field(ge=0, le=0x7FF)] | None = None   # inject: a rogue node's frame
     data: str | None = None                                         # inject: payload as hex
     period_s: Span | None = None                                # inject: repeat until for_s ends
+    setpoint_rad_s: Annotated[float, Field(ge=-10_000.0, le=10_000.0)] | None = None  # inject: a rogue setpoint
 
     @field_validator("data")
     @classmethod
@@ -89,8 +96,20 @@ class Event(ConfigModel):
             raise ValueError("'friction' needs `friction_mu:`")
         if self.do == "delay" and self.delay_s <= 0:
             raise ValueError("'delay' needs `delay_s:` > 0")
-        if self.do == "inject" and (self.frame_id is None or self.data is None):
-            raise ValueError("'inject' needs `frame_id:` and `data:` (hex)")
+        if self.do == "inject":
+            raw = self.frame_id is not None or self.data is not None
+            if raw == (self.setpoint_rad_s is not None) or (raw and (self.frame_id is None or self.data is None)):
+                raise ValueError("'inject' needs `frame_id:` and `data:` (hex), or `setpoint_rad_s:` (the setpoint "
+                                 "frames of `wheels`, in the robot's protocol)")
+            if self.frames is not None and self.frames != ["setpoint"]:
+                raise ValueError("'inject' sends setpoint frames only (`setpoint_rad_s:`); leave out `frames:`")
+        elif self.setpoint_rad_s is not None:
+            raise ValueError("`setpoint_rad_s:` is for 'inject' only")
+        if (self.frames is not None or self.wheels is not None) and self.do not in (
+                "drop", "delay", "duplicate", "corrupt", "bus_off", "inject"):
+            raise ValueError("`frames:` and `wheels:` name frames for the bus faults and 'inject'")
+        if self.wheels is not None and self.frames is None and self.do != "inject":
+            raise ValueError("`wheels:` says whose `frames:` are meant: give `frames:` too")
         if self.period_s is not None and self.do != "inject":
             raise ValueError("`period_s:` is for 'inject' only")
         return self
@@ -290,15 +309,33 @@ def resolved_roles(sc: Scenario, robot) -> list[str]:
 
 
 def check_wheels(sc: Scenario, robot, source: str, text: str = "") -> None:
-    """Every event's `wheel:` must name a wheel of the robot (by slot, name or role)."""
+    """Every event's `wheel:` and `wheels:` must name wheels of the robot (by slot, name or role)."""
     lines = line_map(text) if text else {}
     for i, ev in enumerate(sc.events):
-        if ev.wheel is not None and wheel_slot(ev.wheel, robot) is None:
-            line = lines.get(("events", i, "wheel")) or lines.get(("events", i))
-            where = f"{source}:{line}" if line else source
-            raise ConfigError(f"{where}: events[{i}].wheel: no wheel {ev.wheel!r} on {robot.name} "
-                              f"(wheels: {', '.join(w.name for w in robot.wheels)}; or a slot "
-                              f"0..{len(robot.wheels) - 1}; or a role: {', '.join(ROLES)})")
+        refs = [("wheel", ev.wheel)] if ev.wheel is not None else []
+        refs += [(f"wheels[{k}]", w) for k, w in enumerate(ev.wheels or ())]
+        for field, ref in refs:
+            if wheel_slot(ref, robot) is None:
+                line = (lines.get(("events", i, "wheels", int(field[7:-1]))) if field != "wheel" else None) \
+                    or lines.get(("events", i, field.split("[")[0])) or lines.get(("events", i))
+                where = f"{source}:{line}" if line else source
+                raise ConfigError(f"{where}: events[{i}].{field}: no wheel {ref!r} on {robot.name} "
+                                  f"(wheels: {', '.join(w.name for w in robot.wheels)}; or a slot "
+                                  f"0..{len(robot.wheels) - 1}; or a role: {', '.join(ROLES)})")
+
+
+def event_slots(ev: Event, robot) -> list[int]:
+    """The wheel slots an event's `wheels:` names (every wheel when it names none)."""
+    if ev.wheels is None:
+        return list(range(len(robot.wheels)))
+    out = []
+    for ref in ev.wheels:
+        k = wheel_slot(ref, robot)
+        if k is None:
+            raise ConfigError(f"scenario: no wheel {ref!r} on {robot.name}")
+        if k not in out:
+            out.append(k)
+    return out
 
 
 def twist_warnings(sc: Scenario, robot, source: str = "", text: str = "") -> list[str]:

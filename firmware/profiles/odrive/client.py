@@ -4,9 +4,11 @@ Nothing here waits: every step is a frame sent in the controller's tick, every a
 receive handler stores.
 
 - ENABLE: to every axis Clear_Errors, Set_Controller_Mode(VELOCITY_CONTROL, PASSTHROUGH),
-  Set_Axis_State(CLOSED_LOOP_CONTROL), as odrive_ros2_control activates an axis; the heartbeat's
-  state then says when it is armed (supervision waits for it, below). DISABLE:
-  Set_Axis_State(IDLE). CLEAR_ERRORS (the controller's RESET): Clear_Errors.
+  Set_Axis_State(CLOSED_LOOP_CONTROL), as odrive_ros2_control activates an axis, one step per
+  tick (frames queued together go out lowest id first on a bus that arbitrates, and
+  Set_Axis_State's id is below Clear_Errors'); the heartbeat's state then says when it is armed
+  (supervision waits for it, below). DISABLE: Set_Axis_State(IDLE). CLEAR_ERRORS (the
+  controller's RESET): Clear_Errors. Lifecycle commands keep their order, one step a tick.
 - Every tick, one Set_Input_Vel per axis (velocity in the axis' turns/s, the feed-forward torque
   at the motor shaft, the wheel's `inverted` flag applied): it also feeds the axis' watchdog.
 - E-stop: an ODrive's Estop disarms at once and the wheel coasts, so with
@@ -14,8 +16,11 @@ receive handler stores.
   `drivers.stop_ramp_rad_s2` from its measured speed (the axes stay in closed loop), and sends
   Estop to every axis once every wheel is at rest (or STOP_HOLD_MAX_S after the ramp ended): a
   category-1 stop, the axes then latched (ESTOP_REQUESTED) until RESET. Without it, Estop at
-  once (category 0). QUICK_STOP (an id clash): the same ramp, then Set_Axis_State(IDLE) (an armed
-  ODrive obeys any master; a disarmed one ignores every setpoint until ENABLE).
+  once (category 0). QUICK_STOP (an id clash: another node sends the client's frames): the same
+  ramp, then Set_Axis_State(IDLE) to every axis once the wheels are at rest; while the other
+  sender goes on (clashes after the stop began), as soon as the ramp has held zero for
+  STOP_SETTLE_S, whatever the wheels' speed: an armed ODrive obeys any master, so the other
+  sender keeps a wheel moving, and a disarmed one ignores every setpoint until ENABLE.
 - In: Heartbeat (state, Axis_Error), Get_Encoder_Estimates (positions as float32 turns,
   differenced in float64 by the odometry: the error stays within one float32 step of the last
   value instead of growing), Get_Iq (current, when the axes send it). Supervision: a heartbeat
@@ -31,6 +36,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from functools import partial
 from typing import TYPE_CHECKING
 
@@ -42,7 +48,7 @@ from holocart.bus.hostframes import host_protocol
 from holocart.firmware.config import RobotConfig
 from holocart.firmware.controller.lifecycle import DriverCommand
 from holocart.firmware.driver.lifecycle import DriverState
-from holocart.firmware.driver.stop_ramp import StopRamp
+from holocart.firmware.driver.stop_ramp import STOP_SETTLE_S, StopRamp
 from holocart.firmware.errors import ProtocolError
 from holocart.firmware.profiles.odrive.driver import CLOSED_LOOP, IDLE, PASSTHROUGH, VELOCITY_CONTROL
 from holocart.firmware.profiles.odrive.units import AxisUnits
@@ -52,7 +58,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-__all__ = ["OdriveDriverClient", "HEARTBEAT_PERIODS", "STOP_ZERO_BAND_RAD_S"]
+__all__ = ["OdriveDriverClient", "HEARTBEAT_PERIODS", "STOP_ZERO_BAND_RAD_S", "STOP_SETTLE_S"]
 
 #: a heartbeat older than this many heartbeat periods means the axis is silent
 HEARTBEAT_PERIODS = 3.0
@@ -115,12 +121,14 @@ class OdriveDriverClient:
         idle = [command(c["Set_Axis_State"], Axis_Requested_State=IDLE) for c in codecs]
         self._estop_frames = [command(c["Estop"]) for c in codecs]
         self._idle_frames = idle
-        #: what each lifecycle command sends, in order (axis by axis, as odrive_ros2_control)
-        self._frames: dict[DriverCommand, list[tuple[MessageCodec, list[float]]]] = {
-            DriverCommand.ENABLE: [f for i in range(n) for f in (cl[i], mode[i], arm[i])],
-            DriverCommand.DISABLE: idle,
-            DriverCommand.CLEAR_ERRORS: cl,
+        #: what each lifecycle command sends: steps, one per tick, each to every axis
+        self._steps: dict[DriverCommand, tuple[list[tuple[MessageCodec, list[float]]], ...]] = {
+            DriverCommand.ENABLE: (cl, mode, arm),
+            DriverCommand.DISABLE: (idle,),
+            DriverCommand.CLEAR_ERRORS: (cl,),
         }
+        self._queue: deque[list[tuple[MessageCodec, list[float]]]] = deque()
+        self._step_sent_at: float | None = None
         hb0 = codecs[0]["Heartbeat"]
         self._hb_i = (hb0.signal_names.index("Axis_State"), hb0.signal_names.index("Axis_Error"))
         self._err_names = dict(hb0.signal("Axis_Error").choices or {})
@@ -144,6 +152,7 @@ class OdriveDriverClient:
                                 STOP_ZERO_BAND_RAD_S) for i in range(n)]
         self._stop: str | None = None          # _ESTOP / _QUICK while braking
         self._estop_due = False                # send Estop at the next transmit
+        self._clash_mark = 0                   # id clashes when the stop began
         self._last_tx: float | None = None
         #: the stops the client performed: (time the wheels were released, "estop" / "quick_stop")
         self.stops: list[tuple[float, str]] = []
@@ -193,6 +202,7 @@ class OdriveDriverClient:
             self._estop_due = True
 
     def _start_stop(self, kind: str) -> None:
+        self._clash_mark = self.ctl.id_clashes
         if self._stop is None:
             fb = self.ctl.feedback
             for slot, ramp in enumerate(self._ramps):
@@ -204,8 +214,15 @@ class OdriveDriverClient:
         for c, vals in frames:
             send(c, vals, now)
 
+    def _next_step(self, now: float) -> None:
+        """Send the next queued lifecycle step, at most one per tick."""
+        if self._queue and self._step_sent_at != now:
+            self._step_sent_at = now
+            self._send_all(self._queue.popleft(), now)
+
     def send_setpoints(self, speeds: list[float], torques: list[float], now: float) -> bool:
         """One Set_Input_Vel per axis: the controller's setpoints, or the client's stop ramp."""
+        self._next_step(now)
         last = self._last_tx
         dt = 0.0 if last is None else max(0.0, min(now - last, 5.0 * self.ctl.period_s))
         self._last_tx = now
@@ -224,7 +241,9 @@ class OdriveDriverClient:
             if stop is not None:
                 ramp = self._ramps[slot]
                 t, ff = ramp.step(dt)
-                if not (t == 0.0 and ramp.done(fb.speed[slot], now)):
+                # while another sender goes on moving the wheels, their speed says nothing
+                speed = 0.0 if stop == _QUICK and self.ctl.id_clashes != self._clash_mark else fb.speed[slot]
+                if not (t == 0.0 and ramp.done(speed, now)):
                     done = False
             else:
                 t, ff = speeds[slot], torques[slot]
@@ -242,6 +261,7 @@ class OdriveDriverClient:
         return ok
 
     def send_commands(self, commands: list[DriverCommand], now: float) -> None:
+        """Queue each command's steps (one per tick, in order); the first goes out now."""
         for cmd in commands:
             if cmd == DriverCommand.QUICK_STOP:
                 self._start_stop(_QUICK)
@@ -249,4 +269,5 @@ class OdriveDriverClient:
             if cmd in (DriverCommand.ENABLE, DriverCommand.DISABLE) or (
                     cmd == DriverCommand.CLEAR_ERRORS and self._stop == _ESTOP):
                 self._stop = None     # a new lifecycle command ends a stop in progress
-            self._send_all(self._frames[cmd], now)
+            self._queue.extend(self._steps[cmd])
+        self._next_step(now)
