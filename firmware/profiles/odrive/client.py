@@ -18,7 +18,7 @@ receive handler stores.
   category-1 stop, the axes then latched (ESTOP_REQUESTED) until RESET. Without it, Estop at
   once (category 0). QUICK_STOP (an id clash: another node sends the client's frames): the same
   ramp, then Set_Axis_State(IDLE) to every axis once the wheels are at rest; while the other
-  sender goes on (clashes after the stop began), as soon as the ramp has held zero for
+  sender goes on (clashes after the ramp reached zero), as soon as the ramp has held zero for
   STOP_SETTLE_S, whatever the wheels' speed: an armed ODrive obeys any master, so the other
   sender keeps a wheel moving, and a disarmed one ignores every setpoint until ENABLE.
 - In: Heartbeat (state, Axis_Error), Get_Encoder_Estimates (positions as float32 turns,
@@ -241,6 +241,9 @@ class OdriveDriverClient:
             if stop is not None:
                 ramp = self._ramps[slot]
                 t, ff = ramp.step(dt)
+                if t != 0.0:
+                    # clashes while the wheels ramp down are the burst that started the stop
+                    self._clash_mark = self.ctl.id_clashes
                 # while another sender goes on moving the wheels, their speed says nothing
                 speed = 0.0 if stop == _QUICK and self.ctl.id_clashes != self._clash_mark else fb.speed[slot]
                 if not (t == 0.0 and ramp.done(speed, now)):
