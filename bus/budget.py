@@ -13,6 +13,7 @@ length and the worst case the maximum-stuffing bound for its DLC (``bus.bits.stu
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -70,10 +71,37 @@ def _config_value(cfg: Any, path: str) -> float:
 
 
 def static_budget(cfg: Any, proto: Any = None) -> Budget:
-    """The static bus budget of a RobotConfig (rates from the config, frames from the DBC)."""
+    """The static bus budget of a RobotConfig (rates from the config, frames from the DBC; with
+    `drivers.protocol` odrive, the host frames from holocart.dbc and the axes' frames from
+    ODrive's DBC, see _odrive_rows)."""
+    odrive = proto is None and getattr(cfg.drivers, "protocol", "holocart") == "odrive"
     if proto is None:
+        from holocart.bus.hostframes import holocart_protocol, host_protocol
 
-        proto = protocol()
+        base = cfg.host_id_base
+        proto = host_protocol(base) if odrive else holocart_protocol(base)
+    rows, events = _dbc_rows(cfg, proto)
+    if odrive:
+        more, ev = _odrive_rows(cfg)
+        rows += more
+        events += ev
+    return _budget(cfg, rows, events)
+
+
+def _row(name: str, codecs: list, rate: float, source: str, bitrate: int) -> BudgetRow:
+    dlcs = {c.length for c in codecs}
+    if len(dlcs) != 1:
+        raise ValueError(f"messages of kind {name} differ in DLC")
+    dlc = dlcs.pop()
+    best, worst = stuffed_bounds(dlc, extended=any(c.is_extended_id for c in codecs))
+    fps = rate * len(codecs)
+    return BudgetRow(name=name, messages=tuple(c.name for c in codecs), ids=tuple(c.frame_id for c in codecs),
+                     rate_hz=rate, rate_source=source, frames_per_s=fps, dlc=dlc, best_bits=best, worst_bits=worst,
+                     best_pct=100.0 * fps * best / bitrate, worst_pct=100.0 * fps * worst / bitrate)
+
+
+def _dbc_rows(cfg: Any, proto: Any) -> tuple[list[BudgetRow], list[str]]:
+    """Rows of the frames a holocart.dbc-style protocol budgets through its Hc* attributes."""
     node_ids = {w.node_id for w in cfg.wheels}
     n_wheels = len(cfg.wheels)
     setpoints = cfg.bus.protocol.setpoints
@@ -98,18 +126,49 @@ def static_budget(cfg: Any, proto: Any = None) -> Budget:
     rows = []
     for kind, items in kinds.items():
         sources = {s for _, s in items}
-        dlcs = {c.length for c, _ in items}
-        if len(sources) != 1 or len(dlcs) != 1:
+        if len(sources) != 1:
             raise ValueError(f"DBC: messages of kind {kind} differ in HcRate or DLC")
         source = sources.pop()
-        dlc = dlcs.pop()
-        rate = _config_value(cfg, source)
-        best, worst = stuffed_bounds(dlc, extended=any(c.is_extended_id for c, _ in items))
-        fps = rate * len(items)
-        rows.append(BudgetRow(
-            name=kind, messages=tuple(c.name for c, _ in items), ids=tuple(c.frame_id for c, _ in items),
-            rate_hz=rate, rate_source=source, frames_per_s=fps, dlc=dlc, best_bits=best, worst_bits=worst,
-            best_pct=100.0 * fps * best / bitrate, worst_pct=100.0 * fps * worst / bitrate))
+        rows.append(_row(kind, [c for c, _ in items], _config_value(cfg, source), source, bitrate))
+    return rows, events
+
+
+#: the commands an ODrive client sends on events only (not budgeted)
+_ODRIVE_EVENTS = ("Estop", "Set_Axis_State", "Set_Controller_Mode", "Clear_Errors")
+
+
+def _odrive_rows(cfg: Any) -> tuple[list[BudgetRow], list[str]]:
+    """The axes' frames: one Set_Input_Vel per axis per controller tick, and every cyclic message
+    the axes send (drivers.odrive.*_ms, 0 = off)."""
+    from holocart.bus import cansimple
+
+    o = cfg.drivers.odrive
+    bitrate = int(cfg.bus.bitrate)
+    per_node = [cansimple.node_codecs(o.firmware, w.node_id) for w in cfg.wheels]
+    rows = [_row("Set_Input_Vel", [c["Set_Input_Vel"] for c in per_node], float(cfg.controller.loop_rate_hz),
+                 "controller.loop_rate_hz", bitrate)]
+    for cmd, field in cansimple.CYCLIC[o.firmware].items():
+        ms = getattr(o, field)
+        if ms > 0 and cmd in per_node[0]:
+            rows.append(_row(cmd, [c[cmd] for c in per_node], 1000.0 / ms, f"drivers.odrive.{field}", bitrate))
+    return rows, list(_ODRIVE_EVENTS)
+
+
+def fitting_rate_hz(budget: Budget, source: str, pct: float) -> float:
+    """The highest rate of the rows set by `source` (e.g. controller.loop_rate_hz) that keeps the
+    worst-case load at or below `pct` with every other row as it is (0: nothing fits)."""
+    scaled = sum(r.frames_per_s / r.rate_hz * r.worst_bits for r in budget.rows if r.rate_source == source
+                 and r.rate_hz > 0)
+    fixed = sum(r.frames_per_s * r.worst_bits for r in budget.rows if r.rate_source != source)
+    if scaled <= 0:
+        return 0.0
+    return max(0.0, (pct / 100.0 * budget.bitrate - fixed) / scaled)
+
+
+def _budget(cfg: Any, rows: list[BudgetRow], events: list[str]) -> Budget:
+    odrive = getattr(cfg.drivers, "protocol", "holocart") == "odrive"
+    setpoints = "Set_Input_Vel per axis" if odrive else cfg.bus.protocol.setpoints
+    bitrate = int(cfg.bus.bitrate)
     rows.sort(key=lambda r: min(r.ids))
     best_bps = sum(r.frames_per_s * r.best_bits for r in rows)
     worst_bps = sum(r.frames_per_s * r.worst_bits for r in rows)
@@ -120,10 +179,23 @@ def static_budget(cfg: Any, proto: Any = None) -> Budget:
         warning = (f"worst-case bus load {worst_pct:.1f} % exceeds {WARN_PCT:.0f} % at {bitrate} bit/s: "
                    f"little headroom for retransmissions and events; lower loop or feedback rates"
                    + (", or use packed setpoints" if setpoints == "per_wheel" else ""))
-    return Budget(bitrate=bitrate, setpoints=setpoints, rows=tuple(rows),
-                  frames_per_s=sum(r.frames_per_s for r in rows), best_bits_per_s=best_bps,
-                  worst_bits_per_s=worst_bps, best_pct=best_pct, worst_pct=worst_pct,
-                  warning=warning, events=tuple(events))
+    b = Budget(bitrate=bitrate, setpoints=setpoints, rows=tuple(rows),
+               frames_per_s=sum(r.frames_per_s for r in rows), best_bits_per_s=best_bps,
+               worst_bits_per_s=worst_bps, best_pct=best_pct, worst_pct=worst_pct,
+               warning=warning, events=tuple(events))
+    if warning and odrive:
+        b = dataclasses.replace(b, warning=f"worst-case bus load {worst_pct:.1f} % exceeds {WARN_PCT:.0f} % at "
+                                           f"{bitrate} bit/s: {odrive_advice(b, WARN_PCT)}")
+    return b
+
+
+def odrive_advice(b: Budget, pct: float) -> str:
+    """What controller rate fits an ODrive bus at `pct` worst-case load."""
+    fit = fitting_rate_hz(b, "controller.loop_rate_hz", pct)
+    if fit >= 1:
+        return f"controller.loop_rate_hz <= {int(fit)} Hz fits {pct:.0f} % (one Set_Input_Vel per axis per tick)"
+    return "the cyclic messages alone exceed it: lengthen drivers.odrive.*_ms or raise bus.bitrate"
+
 
 
 def format_budget(budget: Budget) -> str:

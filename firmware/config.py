@@ -1017,5 +1017,10 @@ def _check_budget(cfg: RobotConfig, source: str, text: str) -> None:
     if b.worst_pct > 100.0:
         line = line_map(text).get(("bus",), None) if text else None
         where = f"{source}:{line}" if line else source
+        if cfg.drivers.protocol == "odrive":
+            from holocart.bus.budget import WARN_PCT, odrive_advice
+
+            raise ConfigError(f"{where}: bus: worst-case load {b.worst_pct:.1f} % > 100 % at "
+                              f"{cfg.bus.bitrate} bit/s: {odrive_advice(b, WARN_PCT)}")
         raise ConfigError(f"{where}: bus: worst-case load {b.worst_pct:.1f} % > 100 % at "
                           f"{cfg.bus.bitrate} bit/s: lower loop or feedback rates, or use packed setpoints")

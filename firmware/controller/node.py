@@ -260,6 +260,9 @@ class MotionController(Node):
             log.warning("%s: id clash: another node sends 0x%03x", self.name, frame_id)
             self._drv_tx.extend(TRANSITIONS[(self._state, ControllerEvent.ID_CLASH)].drivers)
         self._enter_fault(_F_CLASH, self._rx_now)
+        hook = getattr(self.client, "on_id_clash", None)   # (optional: a client that wants to know whom)
+        if hook is not None:
+            hook(frame_id, self._rx_now)
 
     # ============================================================================================
     # transitions

@@ -1,7 +1,8 @@
 """holocart check CONFIG: what a robot engineer wants to see before powering up.
 
 Wheels table, the Jacobian J with its rank and condition number, top speeds along x, y and yaw
-at the wheel-speed limit, the worst and best translation directions, and the static bus budget.
+at the wheel-speed limit, the worst and best translation directions, the static bus budget of the
+drivers' protocol and the CAN id map (host frames, the drivers' ids, reserved ranges).
 Exit 0 when the config is valid, 2 with a one-line error otherwise.
 """
 
@@ -24,6 +25,7 @@ def add_arguments(p) -> None:
 def report(cfg: RobotConfig) -> dict:
     """Everything `check` prints, as plain data."""
     from holocart.bus.budget import static_budget
+    from holocart.bus.idmap import id_map
 
     kin = cfg.kinematics()
     limit = cfg.controller.max_wheel_speed_rad_s
@@ -61,6 +63,7 @@ def report(cfg: RobotConfig) -> dict:
         "worst_direction": {"angle_deg": math.degrees(dirs.worst_angle), "speed_m_s": dirs.worst_speed},
         "best_direction": {"angle_deg": math.degrees(dirs.best_angle), "speed_m_s": dirs.best_speed},
         "bus_budget": dataclasses.asdict(budget),
+        "id_map": dataclasses.asdict(id_map(cfg)),
         "warnings": warnings,
     }
 
@@ -94,6 +97,7 @@ def format_report(r: dict, budget_text: str) -> str:
 
 def run(args) -> int:
     from holocart.bus.budget import format_budget, static_budget
+    from holocart.bus.idmap import format_id_map, id_map
 
     cfg = load_robot(args.config, args.set)
     r = report(cfg)
@@ -101,4 +105,6 @@ def run(args) -> int:
         print(json.dumps(r, indent=2, default=float))
     else:
         print(format_report(r, format_budget(static_budget(cfg))))
+        print()
+        print(format_id_map(id_map(cfg)))
     return 0

@@ -17,10 +17,10 @@ receive handler stores.
   Estop to every axis once every wheel is at rest (or STOP_HOLD_MAX_S after the ramp ended): a
   category-1 stop, the axes then latched (ESTOP_REQUESTED) until RESET. Without it, Estop at
   once (category 0). QUICK_STOP (an id clash: another node sends the client's frames): the same
-  ramp, then Set_Axis_State(IDLE) to every axis once the wheels are at rest; while the other
-  sender goes on (clashes after the ramp reached zero), as soon as the ramp has held zero for
-  STOP_SETTLE_S, whatever the wheels' speed: an armed ODrive obeys any master, so the other
-  sender keeps a wheel moving, and a disarmed one ignores every setpoint until ENABLE.
+  ramp, then Set_Axis_State(IDLE) to every axis once the wheels are at rest. An axis the other
+  node goes on commanding after the stop began cannot be held (an armed ODrive obeys any
+  master): it gets Set_Axis_State(IDLE) at once, and a disarmed axis ignores every setpoint until
+  ENABLE; its wheel rolls with the robot the other wheels brake.
 - In: Heartbeat (state, Axis_Error), Get_Encoder_Estimates (positions as float32 turns,
   differenced in float64 by the odometry: the error stays within one float32 step of the last
   value instead of growing), Get_Iq (current, when the axes send it). Supervision: a heartbeat
@@ -152,7 +152,12 @@ class OdriveDriverClient:
                                 STOP_ZERO_BAND_RAD_S) for i in range(n)]
         self._stop: str | None = None          # _ESTOP / _QUICK while braking
         self._estop_due = False                # send Estop at the next transmit
-        self._clash_mark = 0                   # id clashes when the stop began
+        #: per axis: when another node last sent one of the client's frames to it (-inf: never)
+        self._clash_at = [-math.inf] * n
+        self._stop_at = -math.inf              # when the stop in progress began
+        self._released: set[int] = set()       # axes a quick stop disarmed at once (see send_setpoints)
+        self._slot_of = {cod.frame_id: slot for slot, c in enumerate(codecs) for cod in c.values()
+                         if not cansimple.from_odrive(cod)}
         self._last_tx: float | None = None
         #: the stops the client performed: (time the wheels were released, "estop" / "quick_stop")
         self.stops: list[tuple[float, str]] = []
@@ -201,9 +206,17 @@ class OdriveDriverClient:
             self._stop = None
             self._estop_due = True
 
+    def on_id_clash(self, frame_id: int, now: float) -> None:
+        """Another node sent `frame_id`, one of the client's frames (the controller latches FAULT
+        and asks for QUICK_STOP): remember which axis it commands."""
+        slot = self._slot_of.get(frame_id)
+        if slot is not None:
+            self._clash_at[slot] = now
+
     def _start_stop(self, kind: str) -> None:
-        self._clash_mark = self.ctl.id_clashes
         if self._stop is None:
+            self._stop_at = self.ctl.rx_now
+            self._released.clear()
             fb = self.ctl.feedback
             for slot, ramp in enumerate(self._ramps):
                 ramp.start(fb.speed[slot])
@@ -241,12 +254,18 @@ class OdriveDriverClient:
             if stop is not None:
                 ramp = self._ramps[slot]
                 t, ff = ramp.step(dt)
-                if t != 0.0:
-                    # clashes while the wheels ramp down are the burst that started the stop
-                    self._clash_mark = self.ctl.id_clashes
-                # while another sender goes on moving the wheels, their speed says nothing
-                speed = 0.0 if stop == _QUICK and self.ctl.id_clashes != self._clash_mark else fb.speed[slot]
-                if not (t == 0.0 and ramp.done(speed, now)):
+                if stop == _QUICK and self._clash_at[slot] > self._stop_at + self.ctl.period_s:
+                    # another node goes on commanding this axis: an armed ODrive obeys any
+                    # master, so it is disarmed now (it then ignores every setpoint) and its
+                    # wheel rolls with the robot the others brake
+                    if slot not in self._released:
+                        self._released.add(slot)
+                        cod, vals0 = self._idle_frames[slot]
+                        send(cod, vals0, now)
+                        log.info("%s: ODrive node %d goes on hearing another master: IDLE", self.ctl.name,
+                                 self.nodes[slot])
+                    continue
+                if t != 0.0 or not ramp.done(fb.speed[slot], now):
                     done = False
             else:
                 t, ff = speeds[slot], torques[slot]
