@@ -258,6 +258,12 @@ class OdriveConfig(ConfigModel):
                       Annotated[int, Field(ge=0, le=255)]] = (4, 4, 58)   # Get_Version: ODrive Pro 58 V
     estop_ramp: bool = True   # the controller's e-stop: brake along drivers.stop_ramp_rad_s2, then Estop
 
+    @field_validator("firmware", mode="before")
+    @classmethod
+    def _firmware_number(cls, v: Any) -> Any:
+        # `firmware: 0.6` unquoted in YAML, or --set drivers.odrive.firmware=0.5, is a float
+        return {0.5: "0.5", 0.6: "0.6"}.get(v, v) if isinstance(v, float) else v
+
     @model_validator(mode="after")
     def _firmware_frames(self) -> "OdriveConfig":
         if self.firmware == "0.5":

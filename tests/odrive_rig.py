@@ -7,7 +7,9 @@ Not a test module: the ODrive tests import it (tests/test_odrive_*.py).
 
 from __future__ import annotations
 
+import functools
 import itertools
+import logging
 import struct
 from pathlib import Path
 
@@ -33,15 +35,24 @@ GET_ENCODER, SET_CONTROLLER_MODE, SET_INPUT_VEL, SET_INPUT_TORQUE, SET_LIMITS = 
 GET_IQ, REBOOT, CLEAR_ERRORS, SET_VEL_GAINS, GET_TORQUES = 0x14, 0x16, 0x18, 0x1B, 0x1C
 
 
+@functools.lru_cache(maxsize=None)
 def peer_db(fw: str = "0.6") -> cantools.database.can.Database:
     """ODrive's DBC, strict, with every node id folded onto the Axis0 messages (frame_id_mask)."""
-    db = cantools.database.load_file(str(PEER_DBC[fw]), strict=True, frame_id_mask=0x1F)
+    lg = logging.getLogger("cantools")
+    level = lg.level
+    lg.setLevel(logging.ERROR)   # (it warns once per folded message)
+    try:
+        db = cantools.database.load_file(str(PEER_DBC[fw]), strict=True, frame_id_mask=0x1F)
+    finally:
+        lg.setLevel(level)
     assert isinstance(db, cantools.database.can.Database)
     return db
 
 
 def odrive_cfg(*sets: str, config: Path = CONFIG):
-    return load_robot(config, list(sets))
+    """The shipped ODrive robot with its axes' watchdog off (ODrive's default; a test that wants
+    it sets it), and `sets` (--set syntax)."""
+    return load_robot(config, ["drivers.odrive.watchdog_timeout_s=0", *sets])
 
 
 def fid(node: int, cmd: int) -> int:

@@ -111,6 +111,9 @@ GAP_SPEED_MARGIN = 1.5
 #: (a real-time hiccup must not dump a large integral step into the motor); the speed estimate
 #: and the fault timers use the true interval.
 MAX_DT_PERIODS = 4.0
+#: with the watchdog off, setpoints at most this far apart are a stream (a new one is reached by
+#: the time the next is due); a lone setpoint is reached in one tick
+STREAM_MAX_S = 0.1
 
 _ENABLED, _DISABLED, _FAULT = DriverState.ENABLED, DriverState.DISABLED, DriverState.FAULT
 #: control modes (set_control_mode)
@@ -555,7 +558,9 @@ class MotorDriver(Node):
         # setpoint interval; one tick for a stop ramp or a lone setpoint)
         span = self.period_s
         sp_dt = self._sp_dt
-        if span < sp_dt <= self.watchdog.timeout_s and not self._braking and self._input_ramp is None:
+        # (a stream: setpoints within the watchdog's timeout, or STREAM_MAX_S with the watchdog off)
+        stream = self.watchdog.timeout_s if self.watchdog.enabled else STREAM_MAX_S
+        if span < sp_dt <= stream and not self._braking and self._input_ramp is None:
             span = sp_dt
         est.follow(closed, t, now, span)
 

@@ -95,6 +95,8 @@ _SUB_ERRORS_05 = {
     ("Get_Encoder_Error", "Encoder_Error"): {DriverError.ENCODER_LOSS: "NO_RESPONSE"},
     ("Get_Controller_Error", "Controller_Error"): {DriverError.COMMAND_RANGE: "INVALID_INPUT_MODE"},
 }
+#: commands accepted without payload whatever their DBC length (what is left out reads as 0)
+_OPTIONAL_PAYLOAD = frozenset({"Clear_Errors", "Reboot"})
 #: a temperature the emulated board reports (no thermal model), °C
 AMBIENT_C = 25.0
 #: an unaddressed axis answers discovery after this delay, spread by its serial number (s)
@@ -156,7 +158,8 @@ class OdriveDriverWire:
         states = {v: k for k, v in (hb.signal("Axis_State").choices or {}).items()}
         if any(states.get(n) != v for n, v in AXIS_STATES.items()):
             raise ProtocolError(f"{self.fw} Heartbeat.Axis_State: the VAL_ table is not ODrive's axis states")
-        self._need = {cmd: _need(c) for cmd, c in t.items()}
+        # Clear_Errors' Identify and Reboot's Action are optional (0.5 sends both with no payload)
+        self._need = {cmd: 0 if cmd in _OPTIONAL_PAYLOAD else _need(c) for cmd, c in t.items()}
         self._commands: dict[str, Callable[[dict[str, Any]], None]] = {
             "Estop": self._estop, "Set_Axis_State": self._set_axis_state,
             "Set_Controller_Mode": self._set_controller_mode, "Set_Input_Vel": self._set_input_vel,
