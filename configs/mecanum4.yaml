@@ -86,6 +86,7 @@ drivers:
     vel_ramp_rate: 1.0          # VEL_RAMP input mode, turns/s^2 (ODrive's default)
     hw_version: [4, 4, 58]      # what Get_Version reports (ODrive Pro, 58 V)
     estop_ramp: true            # the controller's e-stop: brake along stop_ramp_rad_s2, then Estop
+    arm_timeout_s: 1.0          # ENABLE: how long an axis may take to report CLOSED_LOOP_CONTROL
 
 bus:
   interface: virtual            # any python-can interface: virtual, socketcan, pcan, slcan, ...

@@ -71,6 +71,7 @@ drivers:
     vel_ramp_rate: 1.0
     hw_version: [5, 2, 0]       # what Get_Version reports
     estop_ramp: true            # the controller brakes the wheels, then sends Estop
+    arm_timeout_s: 1.0          # ENABLE: how long an axis may take to report CLOSED_LOOP_CONTROL
 
 bus:
   interface: socketcan          # holocart drivers / controller on a real bus; `holocart run` uses lockstep

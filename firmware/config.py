@@ -257,6 +257,9 @@ class OdriveConfig(ConfigModel):
     hw_version: tuple[Annotated[int, Field(ge=0, le=255)], Annotated[int, Field(ge=0, le=255)],
                       Annotated[int, Field(ge=0, le=255)]] = (4, 4, 58)   # Get_Version: ODrive Pro 58 V
     estop_ramp: bool = True   # the controller's e-stop: brake along drivers.stop_ramp_rad_s2, then Estop
+    #: the controller's ENABLE gives each axis this long to report CLOSED_LOOP_CONTROL in its
+    #: heartbeat (then DRIVER_DISABLED); at least 3 heartbeat periods are always given
+    arm_timeout_s: Annotated[float, Field(ge=0.0, le=60.0)] = 1.0
 
     @field_validator("firmware", mode="before")
     @classmethod

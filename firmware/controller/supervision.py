@@ -41,10 +41,11 @@ class Supervision:
         self.drivers_ok = 0
         self._seen_enabled = [False] * fb.n
 
-    def track_status(self, timeout_s: float) -> None:
-        """State and errors come in their own status frame (fb.status_time), at most this old."""
+    def track_status(self, timeout_s: float, arm_s: float = 0.0) -> None:
+        """State and errors come in their own status frame (fb.status_time), at most this old;
+        a driver may take `arm_s` after an activation to report itself enabled."""
         self.status_timeout_s = float(timeout_s)
-        self.settle_s = max(self.timeout_s, self.status_timeout_s)
+        self.settle_s = max(self.timeout_s, self.status_timeout_s, float(arm_s))
 
     def activated(self, t_active: float) -> None:
         self.t_active = t_active

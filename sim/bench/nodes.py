@@ -82,14 +82,22 @@ class DriversSide:
         return cls(cfg, plant, nodes)
 
     def schedule(self, clock: Clock) -> Scheduler:
-        """The plant steps up to each driver instant in its fixed steps: one wake-up per driver
-        period (every distinct instant costs a sleep and a spin), then every driver."""
+        """One wake-up per driver period (every distinct instant costs a sleep and a spin); each
+        driver first steps the plant up to its own instant (in the plant's fixed steps) and runs
+        at the plant's time, so the encoder count it reads and the time it reads it at agree
+        (its speed estimate divides one by the other), however late a loaded host wakes it."""
         cfg = self.cfg
         period = 1.0 / cfg.drivers.loop_rate_hz
         sched = Scheduler(clock, catch_exceptions=True)
-        sched.add("plant", max(cfg.plant.step_s, period), self.plant.advance)
+        plant = self.plant
         for d in self.nodes:
-            sched.add_node(d, period, name=f"driver{d.node_id}")
+            def run(now: float, poll=d.poll, tick=d.tick) -> None:
+                plant.advance(now)
+                t = plant.time      # the step boundary just reached: the encoder's instant
+                poll(t)
+                tick(t)
+
+            sched.add(f"driver{d.node_id}", period, run)
         return sched
 
     @property

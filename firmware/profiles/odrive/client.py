@@ -7,7 +7,7 @@ receive handler stores.
   Set_Axis_State(CLOSED_LOOP_CONTROL), as odrive_ros2_control activates an axis, one step per
   tick (frames queued together go out lowest id first on a bus that arbitrates, and
   Set_Axis_State's id is below Clear_Errors'); the heartbeat's state then says when it is armed
-  (supervision waits for it, below). DISABLE: Set_Axis_State(IDLE). CLEAR_ERRORS (the
+  (supervision gives it `drivers.odrive.arm_timeout_s`, below). DISABLE: Set_Axis_State(IDLE). CLEAR_ERRORS (the
   controller's RESET): Clear_Errors. Lifecycle commands keep their order, one step a tick.
 - Every tick, one Set_Input_Vel per axis (velocity in the axis' turns/s, the feed-forward torque
   at the motor shaft, the wheel's `inverted` flag applied): it also feeds the axis' watchdog.
@@ -143,7 +143,7 @@ class OdriveDriverClient:
             ctl.handlers[c["Get_Iq"].frame_id] = partial(self._on_iq, slot)
             fb.rad_per_unit[slot] = self.units[slot].rad_per_turn
         ctl.tx_ids = ctl.tx_ids | {cod.frame_id for c in codecs for cod in c.values() if not cansimple.from_odrive(cod)}
-        ctl.supervision.track_status(HEARTBEAT_PERIODS * o.heartbeat_ms / 1000.0)
+        ctl.supervision.track_status(HEARTBEAT_PERIODS * o.heartbeat_ms / 1000.0, o.arm_timeout_s)
 
         # the client's own controlled stop (e-stop, quick stop)
         d = cfg.drivers
