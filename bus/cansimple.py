@@ -12,6 +12,7 @@ out: no profile needs them.
 
 from __future__ import annotations
 
+import copy
 import functools
 from collections.abc import Iterable
 from pathlib import Path
@@ -22,7 +23,7 @@ from holocart.bus.codec import MessageCodec, Protocol
 from holocart.firmware.errors import ProtocolError
 
 __all__ = ["FIRMWARES", "FIRMWARE_VERSION", "BROADCAST_NODE", "MAX_NODE_ID", "DBC_DIR", "frame_id", "split_id",
-           "block", "templates", "node_codecs", "axis_protocol", "from_odrive", "dbc_paths", "CYCLIC"]
+           "block", "templates", "node_codecs", "axis_protocol", "from_odrive", "dbc_paths", "CYCLIC", "padded"]
 
 DBC_DIR = Path(__file__).with_name("odrive")
 #: firmware line -> the DBC files that define its wire (the first is ODrive's own)
@@ -94,6 +95,24 @@ def templates(firmware: str) -> dict[str, MessageCodec]:
                 raise ProtocolError(f"{path}: {c.name} has id 0x{c.frame_id:03X}, not a node-0 command")
             out[cmd] = c.moved(c.frame_id, cmd)
     return dict(sorted(out.items(), key=lambda kv: kv[1].frame_id))
+
+
+def padded(codec: MessageCodec, length: int = 8) -> MessageCodec:
+    """The same frame sent with `length` bytes, zeros after the DBC's payload (what
+    odrive_ros2_control sends for Clear_Errors and Estop; a receiver that decodes with the DBC
+    ignores the excess, cantools' default)."""
+    if codec.length >= length:
+        return codec
+    c = copy.copy(codec)
+    enc = codec.encode_seq_checked
+    pad = bytes(length - codec.length)
+
+    def encode_seq_checked(values):  # type: ignore[no-untyped-def]
+        data, saturated = enc(values)
+        return data + pad, saturated
+
+    c.encode_seq_checked = encode_seq_checked  # type: ignore[method-assign]
+    return c
 
 
 def _per_node(names: Iterable[str], node: int) -> tuple[str, ...]:

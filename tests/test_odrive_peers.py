@@ -155,7 +155,14 @@ def test_holocart_controller_drives_odrive_can_mocks_to_closed_loop_and_their_ve
         await asyncio.gather(*(m.main() for m in mocks))
 
     mock_task = loop.create_task(run_mocks())
-    mock_thread = threading.Thread(target=loop.run_until_complete, args=(mock_task,), daemon=True)
+
+    def serve_mocks() -> None:
+        try:
+            loop.run_until_complete(mock_task)
+        except asyncio.CancelledError:    # (the end of the test)
+            pass
+
+    mock_thread = threading.Thread(target=serve_mocks, daemon=True)
     mock_thread.start()
 
     ctl_bus = can.Bus(interface="virtual", channel=ch)
@@ -187,6 +194,9 @@ def test_holocart_controller_drives_odrive_can_mocks_to_closed_loop_and_their_ve
     finally:
         loop.call_soon_threadsafe(mock_task.cancel)
         mock_thread.join(10.0)
+        loop.close()
+        for m in mocks:
+            m.notifier.stop()
     frames = []
     while (m := wire.recv(0)) is not None:
         frames.append(m)
@@ -205,5 +215,5 @@ def test_holocart_controller_drives_odrive_can_mocks_to_closed_loop_and_their_ve
     assert {"Clear_Errors", "Set_Controller_Mode", "Set_Axis_State", "Set_Input_Vel"} <= names
     for m in sent:
         msg = db.get_message_by_frame_id(m.arbitration_id)
-        assert len(m.data) == msg.length == m.dlc, msg.name
-        msg.decode(m.data)
+        assert len(m.data) == m.dlc == 8, msg.name
+        msg.decode(m.data, allow_truncated=False)

@@ -28,8 +28,8 @@ receive handler stores.
   is FEEDBACK_TIMEOUT; Axis_Error != 0 is DRIVER_ERROR (its names are logged); a state other
   than CLOSED_LOOP_CONTROL in ACTIVE is DRIVER_DISABLED.
 
-Everything sent is at the DBC length (8 bytes, Clear_Errors 1 on 0.6) and decodes strictly with
-ODrive's DBC.
+Everything sent is 8 bytes long (Clear_Errors and Estop padded with zeros, as
+odrive_ros2_control sends them) and decodes strictly with ODrive's DBC.
 """
 
 from __future__ import annotations
@@ -114,12 +114,13 @@ class OdriveDriverClient:
         def command(c: MessageCodec, **values: float) -> tuple[MessageCodec, list[float]]:
             return c, [values.get(s, 0) for s in c.signal_names]
 
-        cl = [command(c["Clear_Errors"]) for c in codecs]
+        # every frame at 8 bytes, as odrive_ros2_control sends them (Clear_Errors and Estop too)
+        cl = [command(cansimple.padded(c["Clear_Errors"])) for c in codecs]
         mode = [command(c["Set_Controller_Mode"], Control_Mode=VELOCITY_CONTROL, Input_Mode=PASSTHROUGH)
                 for c in codecs]
         arm = [command(c["Set_Axis_State"], Axis_Requested_State=CLOSED_LOOP) for c in codecs]
         idle = [command(c["Set_Axis_State"], Axis_Requested_State=IDLE) for c in codecs]
-        self._estop_frames = [command(c["Estop"]) for c in codecs]
+        self._estop_frames = [command(cansimple.padded(c["Estop"])) for c in codecs]
         self._idle_frames = idle
         #: what each lifecycle command sends: steps, one per tick, each to every axis
         self._steps: dict[DriverCommand, tuple[list[tuple[MessageCodec, list[float]]], ...]] = {

@@ -1,0 +1,187 @@
+"""What goes on an ODrive robot's wire, checked against ODrive's own DBC and against the frame
+sequences of the clients ODrive users run (restated from drivers.md section 1.8, not copied):
+
+- a whole bench run of configs/mecanum4_odrive.yaml (e-stop, reset, re-enable): every frame the
+  emulated axes and the controller's client send decodes strictly with odrive-cansimple-0.6.10.dbc
+  as PyPI odrive-can ships it, at DLC 8;
+- ODrive's python-can examples (can_simple.py: a 4-byte Set_Axis_State, '<ff' Set_Input_Vel;
+  can_watchdog.py: Set_Input_Vel every 0.5 s), the ROS 2 odrive_can node (Clear_Errors DLC 1,
+  Set_Axis_State DLC 4, Set_Controller_Mode + Set_Input_Vel per control message; it reads only
+  DLC-8 frames and needs Heartbeat, encoder, Get_Iq and Get_Torques before it publishes) and
+  odrive_ros2_control (activation: mode, Clear_Errors, closed loop; Set_Input_Vel per write)
+  drive the emulated axes (tests/odrive_rig.py, lockstep);
+- the controller's odometry from float32 positions: differenced in float64, it stays within one
+  float32 step of the last value, however far the wheels have turned.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+
+import can
+import numpy as np
+import pytest
+from odrive_rig import (CLEAR_ERRORS, CONFIG, GET_ENCODER, GET_IQ, GET_TORQUES, HEARTBEAT, ROOT, SET_AXIS_STATE,
+                        SET_CONTROLLER_MODE, SET_INPUT_VEL, AxisBench, fid, odrive_cfg, peer_db)
+
+from holocart.bus.hostframes import host_protocol
+from holocart.sim.cli.main import main
+
+IDLE, CLOSED_LOOP = 1, 8
+TURNS_PER_RAD = 19.0 / (2 * math.pi)
+
+
+def _log_frames(path) -> list[can.Message]:
+    return list(can.CanutilsLogReader(str(path)))
+
+
+def test_every_frame_of_an_odrive_robot_run_decodes_strictly_with_odrives_dbc(tmp_path):
+    out = tmp_path / "run"
+    code = main(["run", str(CONFIG), "--out", str(out), "--no-plot", "--seed", "0",
+                 "--scenario", str(ROOT / "configs" / "scenarios" / "estop_recover.yaml")])
+    assert code == 0
+    cfg = odrive_cfg()
+    host = {c.frame_id: c for c in host_protocol(cfg.host_id_base)}
+    nodes = {w.node_id for w in cfg.wheels}
+    db = peer_db()
+    names: dict[str, int] = {}
+    frames = _log_frames(out / "bus.log")
+    assert len(frames) > 3_000
+    for m in frames:
+        if m.arbitration_id in host:
+            host[m.arbitration_id].decode(bytes(m.data))     # holocart's own host frames
+            continue
+        assert m.arbitration_id >> 5 in nodes, hex(m.arbitration_id)   # nothing else on the wire
+        msg = db.get_message_by_frame_id(m.arbitration_id)
+        assert m.dlc == len(m.data) == 8, msg.name          # (Clear_Errors and Estop padded)
+        msg.decode(bytes(m.data), allow_truncated=False)     # strict (the excess of the padded ones ignored)
+        cmd = msg.name.split("_", 1)[1]
+        names[cmd] = names.get(cmd, 0) + 1
+    # both sides spoke: the axes' cyclic frames, the client's lifecycle and setpoints, its e-stop
+    assert {"Heartbeat", "Get_Encoder_Estimates", "Set_Input_Vel", "Set_Axis_State", "Set_Controller_Mode",
+            "Clear_Errors", "Estop"} <= set(names), names
+    summary = json.loads((out / "summary.json").read_text())
+    assert all(c["passed"] for c in summary["expectations"]["checks"])
+
+
+def test_odrives_can_simple_example_sequence():
+    # can_simple.py: Set_Axis_State as struct.pack('<I', 8) (4 bytes), wait for a heartbeat whose
+    # '<IBBB' (first 7 bytes) shows state 8, then one Set_Input_Vel '<ff', print the encoder
+    b = AxisBench()
+    b.run(0.01)
+    node = 1
+    b.send(fid(node, SET_AXIS_STATE), struct.pack("<I", 8))
+    state = None
+    for _ in range(50):
+        for m in b.run(0.01):
+            if m.arbitration_id == fid(node, HEARTBEAT):
+                _err, state, _res, _traj = struct.unpack("<IBBB", bytes(m.data[:7]))
+        if state == 8:
+            break
+    assert state == 8
+    b.send(fid(node, SET_INPUT_VEL), struct.pack("<ff", 1.0, 0.0))
+    enc = [struct.unpack("<ff", bytes(m.data)) for m in b.run(1.5) if m.arbitration_id == fid(node, GET_ENCODER)]
+    assert len(enc) == 150
+    assert enc[-1][1] == pytest.approx(1.0, rel=0.05)       # the one wheel drags the robot along
+    b.close()
+
+
+def test_odrives_can_watchdog_example_sequence():
+    # can_watchdog.py: with the axis watchdog on, Set_Input_Vel every 0.5 s keeps it armed; when
+    # the program stops sending, the axis disarms with WATCHDOG_TIMER_EXPIRED
+    b = AxisBench(odrive_cfg("drivers.odrive.watchdog_timeout_s=0.8"))
+    b.run(0.01)
+    b.send(fid(0, SET_AXIS_STATE), struct.pack("<I", 8))
+    b.run(0.01)
+    for _ in range(6):
+        b.send(fid(0, SET_INPUT_VEL), struct.pack("<ff", 1.0, 0.0))
+        b.run(0.5)
+        assert b.last_heartbeat(0)[1:3] == (0, CLOSED_LOOP)
+    b.run(1.0)
+    assert b.last_heartbeat(0)[1:3] == (0x0100_0000, IDLE)
+    b.close()
+
+
+def test_ros2_odrive_can_node_sequence_and_what_it_needs_to_publish():
+    # the ODrive side configured as ros_odrive's README asks: Get_Iq and Get_Torques cyclic
+    b = AxisBench(odrive_cfg("drivers.odrive.iq_ms=20", "drivers.odrive.torques_ms=20"))
+    b.run(0.01)
+    for w in b.cfg.wheels:                       # /request_axis_state CLOSED_LOOP_CONTROL
+        b.send(fid(w.node_id, CLEAR_ERRORS), b"\x00")
+        b.run(0.002)
+        b.send(fid(w.node_id, SET_AXIS_STATE), struct.pack("<I", 8))
+    b.run(0.2)
+    frames = []
+    for _ in range(100):                          # /control_message at 100 Hz: VELOCITY, PASSTHROUGH
+        for w in b.cfg.wheels:
+            v = (-1 if w.inverted else 1) * 5.0
+            b.send(fid(w.node_id, SET_CONTROLLER_MODE), struct.pack("<II", 2, 1))
+            b.send(fid(w.node_id, SET_INPUT_VEL), struct.pack("<ff", v, 0.0))
+        frames += b.run(0.01)
+    for w in b.cfg.wheels:
+        mine = [m for m in frames if m.arbitration_id >> 5 == w.node_id and not m.is_remote_frame]
+        got = {m.arbitration_id & 0x1F for m in mine if m.dlc == 8}
+        assert {HEARTBEAT, GET_ENCODER, GET_IQ, GET_TORQUES} <= got     # /controller_status publishes
+        assert all(m.dlc == 8 for m in mine)                            # verify_length(..., 8)
+        _t, _p, vel = b.encoder(w.node_id, frames)[-1]
+        assert vel == pytest.approx((-1 if w.inverted else 1) * 5.0, rel=0.02)
+        assert b.last_heartbeat(w.node_id)[1:3] == (0, CLOSED_LOOP)
+    b.close()
+
+
+def test_odrive_ros2_control_activation_write_and_deactivation():
+    b = AxisBench()
+    b.run(0.01)
+    for w in b.cfg.wheels:                        # on_activate: mode, Clear_Errors, closed loop (DLC 8)
+        b.send(fid(w.node_id, SET_CONTROLLER_MODE), struct.pack("<II", 2, 1))
+        b.send(fid(w.node_id, CLEAR_ERRORS), bytes(1))
+        b.send(fid(w.node_id, SET_AXIS_STATE), struct.pack("<I", 8).ljust(8, b"\0"))
+    b.run(0.2)
+    assert all(b.last_heartbeat(w.node_id)[2] == CLOSED_LOOP for w in b.cfg.wheels)
+    wheel = 8.0                                   # rad/s: write() sends rad/s / 2π · gear as turns/s
+    for _ in range(150):                          # write() at 100 Hz
+        for w in b.cfg.wheels:
+            b.set_vel(w.node_id, (-1 if w.inverted else 1) * wheel * TURNS_PER_RAD, 0.0)
+        b.run(0.01)
+    truth = b.plant.truth()
+    assert truth.vx == pytest.approx(wheel * 0.05, rel=0.02)        # forward at ω·r
+    for w in b.cfg.wheels:                        # on_deactivate: IDLE
+        b.set_state(w.node_id, IDLE)
+    b.run(0.2)
+    assert all(b.last_heartbeat(w.node_id)[1:3] == (0, IDLE) for w in b.cfg.wheels)
+    assert b.plant.truth().currents == (0.0,) * 4
+    b.close()
+
+
+def test_odometry_differences_float32_positions_within_one_float32_step():
+    """The controller's odometry from Pos_Estimate frames far from zero (10^5 motor turns, where a
+    float32 step is 2^-7 turn): each wheel's angle it accumulates is the float64 difference of the
+    float32 values, so its error against the true angle is at most one float32 step of the last
+    value, after 2000 frames: it does not grow with the number of frames."""
+    from fakes import RecordingBus
+
+    from holocart.firmware.controller.node import MotionController
+
+    cfg = odrive_cfg()
+    bus = RecordingBus()
+    ctl = MotionController(cfg, bus)
+    db = peer_db()
+    start, step, n = 100_000.0, 0.0123, 2000
+    codecs = [db.get_message_by_name(f"Axis{w.node_id}_Get_Encoder_Estimates") for w in cfg.wheels]
+    signs = [-1.0 if w.inverted else 1.0 for w in cfg.wheels]
+    for k in range(n):
+        p = start + k * step
+        bus.inject(*[can.Message(arbitration_id=c.frame_id, is_extended_id=False,
+                                 data=c.encode({"Pos_Estimate": s * p, "Vel_Estimate": 0.0}))
+                     for c, s in zip(codecs, signs)])
+        ctl.poll(k * 0.01)
+        ctl.odometry.update(k * 0.01)
+    rad_per_turn = 2 * math.pi / 19.0
+    exact = (n - 1) * step * rad_per_turn
+    bound = float(np.spacing(np.float32(start + (n - 1) * step))) * rad_per_turn
+    assert ctl.odometry.updates == n - 1 and ctl.odometry.discontinuities == 0
+    for i in range(len(cfg.wheels)):
+        assert abs(ctl.odometry.wheel_pos[i] - exact) <= bound, (i, ctl.odometry.wheel_pos[i] - exact, bound)
+    assert ctl.odometry.x == pytest.approx(exact * 0.05, abs=bound * 0.05 + 1e-9)
