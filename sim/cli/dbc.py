@@ -1,4 +1,5 @@
-"""Print the CAN frame table straight from bus/holocart.dbc (the `holocart dbc` subcommand).
+"""Print the CAN frame table straight from bus/holocart.dbc (the `holocart dbc` subcommand), or with
+`--profile odrive` the ODrive CAN Simple table from ODrive's DBC (bus/odrive/) at one node id.
 
 Every frame with its id, name, sender, period (nominal, and the config field that sets it),
 DLC, worst-case length, and its signals: bit layout (DBC start|length@order, plus the bits it
@@ -19,6 +20,13 @@ from holocart.bus.bits import stuffed_bounds
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dbc", metavar="PATH", help="DBC file to read (default: the shipped bus/holocart.dbc)")
+    parser.add_argument("--profile", choices=("holocart", "odrive"), default="holocart",
+                        help="the drivers protocol whose frames to print: holocart (bus/holocart.dbc) or odrive "
+                             "(ODrive CAN Simple, from ODrive's DBC; ids at --node)")
+    parser.add_argument("--firmware", choices=("0.5", "0.6"), default="0.6",
+                        help="with --profile odrive: the ODrive firmware line (default 0.6)")
+    parser.add_argument("--node", type=int, default=0, metavar="ID",
+                        help="with --profile odrive: the node id the ids are shown for (0..62, default 0)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a text table")
     parser.add_argument("--message", "-m", metavar="PATTERN", action="append",
                         help="only messages whose name matches (e.g. 'DriverFeedback_*'); repeatable")
@@ -142,12 +150,44 @@ def run(args: argparse.Namespace) -> int:
     from holocart.bus.dbc import DBC_PATH
 
     path = getattr(args, "dbc", None)
-    try:
-        proto = protocol(str(path) if path else None)
-    except (OSError, ValueError, NotImplementedError) as exc:  # cantools parse errors are ValueErrors
-        text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        print(f"holocart: {path or DBC_PATH}: cannot load DBC: {text}", file=sys.stderr)
-        return 2
+    profile = getattr(args, "profile", "holocart")
+    source = str(path or DBC_PATH)
+    what = ""
+    if profile == "odrive":
+        from holocart.bus import cansimple
+        from holocart.bus.codec import Protocol
+
+        node = getattr(args, "node", 0)
+        fw = getattr(args, "firmware", "0.6")
+        if path:
+            print("holocart: dbc: --dbc and --profile odrive exclude each other", file=sys.stderr)
+            return 2
+        if not 0 <= node <= cansimple.MAX_NODE_ID:
+            print(f"holocart: dbc: --node {node}: an ODrive node id is 0..{cansimple.MAX_NODE_ID}", file=sys.stderr)
+            return 2
+        from holocart.firmware.config import OdriveConfig
+
+        defaults = OdriveConfig(firmware=fw)
+        codecs = []
+        for name, t in cansimple.templates(fw).items():
+            c = t.moved(cansimple.frame_id(node, t.frame_id))
+            # the period holocart's emulated axis uses (the config's default), not the DBC's
+            field = cansimple.CYCLIC[fw].get(name)
+            c.cycle_time_ms = (getattr(defaults, field) or None) if field else None
+            if field:
+                c.attributes["HcRate"] = f"drivers.odrive.{field}"
+            codecs.append(c)
+        proto = Protocol.from_codecs(codecs)
+        source = ", ".join(p.name for p in cansimple.dbc_paths(fw))
+        what = (f"ODrive CAN Simple, firmware {fw}, node {node} (id = node_id << 5 | cmd_id; "
+                "every value little-endian, floats IEEE float32); ")
+    else:
+        try:
+            proto = protocol(str(path) if path else None)
+        except (OSError, ValueError, NotImplementedError) as exc:  # cantools parse errors are ValueErrors
+            text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            print(f"holocart: {path or DBC_PATH}: cannot load DBC: {text}", file=sys.stderr)
+            return 2
     msgs = describe(proto)
     patterns = getattr(args, "message", None)
     if patterns:
@@ -156,10 +196,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"holocart: no message matches {', '.join(patterns)}", file=sys.stderr)
             return 1
     if getattr(args, "json", False):
-        json.dump({"dbc": str(path or DBC_PATH), "messages": msgs}, sys.stdout, indent=2)
+        json.dump({"dbc": source, "profile": profile, "messages": msgs}, sys.stdout, indent=2)
         sys.stdout.write("\n")
         return 0
-    header = (f"{path or DBC_PATH}: {len(msgs)} frames, classic CAN, "
+    header = (f"{source}: {what}{len(msgs)} frames, classic CAN, "
               f"{'11/29' if any(m['extended'] for m in msgs) else '11'}-bit ids (lower id wins arbitration); "
               f"bits = frame length unstuffed..worst-case stuffed\n")
     sys.stdout.write(format_table(msgs, layout=getattr(args, "layout", False),
