@@ -1,0 +1,180 @@
+"""ODrive CAN Simple on a real SocketCAN bus (vcan0, inside User-Mode Linux): `holocart drivers
+configs/mecanum4_odrive.yaml --bus socketcan:vcan0` as one process, a python-can client written
+the way ODrive's own examples are (struct-packed frames: a 4-byte Set_Axis_State, '<ff'
+Set_Input_Vel every 50 ms, an RTR Get_Encoder_Estimates, then silence) as another, and
+`candump -L` as a third; every verdict is read from the capture and its kernel timestamps.
+
+Run inside User-Mode Linux: ``.ci/uml-vcan python -m pytest -m vcan tests/test_odrive_vcan.py``.
+UML is slow (one CPU for every process, ~270 us per frame), so the emulated axes run their loop
+at 100 Hz with a plant step to match and a coarser encoder (as tests/test_nodes_vcan.py does);
+every wait polls the capture against a generous deadline.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from odrive_rig import peer_db
+from vcan_tools import can_utils
+
+pytestmark = pytest.mark.vcan
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "mecanum4_odrive.yaml"
+WATCHDOG_S = 0.5
+SETS = ["drivers.loop_rate_hz=100", "plant.step_s=0.005", "motor.encoder_cpr=1024",
+        f"drivers.odrive.watchdog_timeout_s={WATCHDOG_S}"]
+NODE_ARGS = [a for s in SETS for a in ("--set", s)] + ["--spin-us", "0", "--max-gap-ms", "20"]
+DEADLINE_S = 60.0
+VEL = 3.0                     # turns/s asked of every axis (negative on the inverted wheels')
+#: a `candump -L` line, data or remote frame: "(1700000000.123456) vcan0 123#DEADBEEF" / "123#R"
+LINE = re.compile(r"^\((?P<ts>\d+\.\d+)\)\s+\S+\s+(?P<id>[0-9A-Fa-f]{3})#(?P<data>R\d?|[0-9A-Fa-f]*)\s*$")
+
+#: the client: ODrive's can_simple.py way, on the interface named on its command line
+CLIENT = r'''
+import struct, sys, time
+import can
+channel, nodes, signs, vel, stream_s = sys.argv[1], [int(n) for n in sys.argv[2].split(",")], \
+    [float(s) for s in sys.argv[3].split(",")], float(sys.argv[4]), float(sys.argv[5])
+bus = can.Bus(interface="socketcan", channel=channel)
+seen = set()
+end = time.monotonic() + 60
+while seen != set(nodes) and time.monotonic() < end:      # a heartbeat of every axis first
+    m = bus.recv(1.0)
+    if m is not None and m.arbitration_id & 0x1F == 0x01:
+        seen.add(m.arbitration_id >> 5)
+for n in nodes:
+    bus.send(can.Message(arbitration_id=n << 5 | 0x18, data=b"\x00", is_extended_id=False))
+    bus.send(can.Message(arbitration_id=n << 5 | 0x07, data=struct.pack("<I", 8), is_extended_id=False))
+armed = set()
+while armed != set(nodes) and time.monotonic() < end:     # wait for CLOSED_LOOP_CONTROL
+    for n, s in zip(nodes, signs):
+        bus.send(can.Message(arbitration_id=n << 5 | 0x0D, data=struct.pack("<ff", s * vel, 0.0),
+                             is_extended_id=False))
+    t = time.monotonic() + 0.05
+    while time.monotonic() < t:
+        m = bus.recv(0.01)
+        if m is not None and m.arbitration_id & 0x1F == 0x01 and struct.unpack("<IBBB", m.data[:7])[1] == 8:
+            armed.add(m.arbitration_id >> 5)
+t_end = time.monotonic() + stream_s
+while time.monotonic() < t_end:
+    for n, s in zip(nodes, signs):
+        bus.send(can.Message(arbitration_id=n << 5 | 0x0D, data=struct.pack("<ff", s * vel, 0.0),
+                             is_extended_id=False))
+    time.sleep(0.05)
+bus.send(can.Message(arbitration_id=nodes[0] << 5 | 0x09, is_remote_frame=True, is_extended_id=False))
+time.sleep(0.2)
+bus.shutdown()
+print("done", sorted(armed))
+'''
+
+
+def _holocart() -> list[str]:
+    here = Path(sys.executable).with_name("holocart")
+    if here.exists():
+        return [str(here)]
+    found = shutil.which("holocart")
+    return [found] if found else [sys.executable, "-m", "holocart.sim.cli.main"]
+
+
+def _capture(path: Path) -> list[tuple[float, int, bytes | None]]:
+    """(kernel timestamp, id, data or None for a remote frame) of every captured frame."""
+    out = []
+    for line in path.read_text(errors="replace").splitlines():
+        m = LINE.match(line)
+        assert m is not None or not line.strip(), f"unparsed candump line {line!r}"
+        if m is None:
+            continue
+        d = m["data"]
+        out.append((float(m["ts"]), int(m["id"], 16), None if d.startswith("R") else bytes.fromhex(d)))
+    return out
+
+
+def test_a_python_can_client_drives_the_emulated_odrives_on_vcan0(vcan_channel, tmp_path):
+    from holocart.firmware.config import load_robot
+
+    cfg = load_robot(CONFIG, SETS)
+    nodes = [w.node_id for w in cfg.wheels]
+    signs = [-1.0 if w.inverted else 1.0 for w in cfg.wheels]
+    cap_path = tmp_path / "capture.log"
+    script = tmp_path / "client.py"
+    script.write_text(CLIENT)
+    procs: dict[str, subprocess.Popen] = {}
+    logs = {n: tmp_path / f"{n}.log" for n in ("candump", "drivers", "client")}
+    try:
+        with open(cap_path, "wb") as out, open(logs["candump"], "wb") as err:
+            procs["candump"] = subprocess.Popen([can_utils("candump"), "-L", vcan_channel], stdout=out, stderr=err)
+        with open(logs["drivers"], "wb") as log:
+            procs["drivers"] = subprocess.Popen(_holocart() + ["drivers", str(CONFIG), "--bus", f"socketcan:{vcan_channel}"]
+                                                + NODE_ARGS, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+        with open(logs["client"], "wb") as log:
+            procs["client"] = subprocess.Popen([sys.executable, str(script), vcan_channel, ",".join(map(str, nodes)),
+                                                ",".join(map(str, signs)), str(VEL), "3.0"],
+                                               stdout=log, stderr=subprocess.STDOUT)
+        assert procs["client"].wait(timeout=DEADLINE_S * 2) == 0, logs["client"].read_text()
+        assert "done [0, 1, 2, 3]" in logs["client"].read_text()
+        t_quiet = time.monotonic()
+        # silence: wait (polling the capture) for every axis' heartbeat to show the watchdog's IDLE
+        def disarmed() -> bool:
+            last = {}
+            for _t, fid, data in _capture(cap_path):
+                if data is not None and fid & 0x1F == 0x01 and fid >> 5 in nodes:
+                    last[fid >> 5] = struct.unpack("<IB", data[:5])
+            return len(last) == 4 and all(v == (0x0100_0000, 1) for v in last.values())
+        while not disarmed():
+            assert procs["drivers"].poll() is None, logs["drivers"].read_text()[-3000:]
+            assert time.monotonic() - t_quiet < DEADLINE_S, "no watchdog IDLE in the capture"
+            time.sleep(0.1)
+        procs["drivers"].send_signal(signal.SIGTERM)
+        assert procs["drivers"].wait(timeout=30) == 0, logs["drivers"].read_text()[-3000:]
+        procs["candump"].send_signal(signal.SIGINT)
+        procs["candump"].wait(timeout=10)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+    frames = _capture(cap_path)
+    db = peer_db()
+    node_of = lambda fid: fid >> 5   # noqa: E731
+    # every frame an axis sent: DLC 8, decodes strictly with ODrive's DBC
+    from_axes = [(t, fid, d) for t, fid, d in frames if d is not None and node_of(fid) in nodes
+                 and any("ODrive" in s for s in db.get_message_by_frame_id(fid).senders) and fid & 0x1F != 0x06]
+    assert len(from_axes) > 100
+    for _t, fid, d in from_axes:
+        assert len(d) == 8
+        db.get_message_by_frame_id(fid).decode(d, allow_truncated=False)
+    # the client's frames as it sent them: the 4-byte Set_Axis_State among them
+    sas = [d for _t, fid, d in frames if fid & 0x1F == 0x07 and d is not None]
+    assert sas and all(len(d) == 4 for d in sas)
+    # armed, then tracking: the encoder estimates of the last second of the stream
+    last_vel = [t for t, fid, d in frames if d is not None and fid & 0x1F == 0x0D]
+    t_stop = max(last_vel)
+    for n, s in zip(nodes, signs):
+        est = [struct.unpack("<ff", d)[1] for t, fid, d in frames
+               if d is not None and fid == (n << 5 | 0x09) and t_stop - 1.0 < t < t_stop]
+        assert est, n
+        mean = sum(est) / len(est)
+        assert mean == pytest.approx(s * VEL, rel=0.1), (n, mean)
+    # the RTR request was answered on its id (a data frame after the request)
+    rtr = [t for t, fid, d in frames if d is None and fid == (nodes[0] << 5 | 0x09)]
+    assert len(rtr) == 1
+    after = [t for t, fid, d in frames if d is not None and fid == (nodes[0] << 5 | 0x09) and t > rtr[0]]
+    assert after
+    # the watchdog: no axis disarmed while fed; each disarmed after the last frame addressed to it,
+    # no sooner than watchdog_timeout_s later (kernel timestamps)
+    for n in nodes:
+        last_fed = max(t for t, fid, d in frames if node_of(fid) == n and
+                       (d is None or not any("ODrive" in x for x in db.get_message_by_frame_id(fid).senders)))
+        idle = [t for t, fid, d in frames if d is not None and fid == (n << 5 | 0x01) and
+                struct.unpack("<IB", d[:5]) == (0x0100_0000, 1)]
+        assert idle and min(idle) > last_fed + WATCHDOG_S - 0.02, (n, last_fed, idle[:1])
