@@ -185,3 +185,53 @@ def test_odometry_differences_float32_positions_within_one_float32_step():
     for i in range(len(cfg.wheels)):
         assert abs(ctl.odometry.wheel_pos[i] - exact) <= bound, (i, ctl.odometry.wheel_pos[i] - exact, bound)
     assert ctl.odometry.x == pytest.approx(exact * 0.05, abs=bound * 0.05 + 1e-9)
+
+
+LIFECYCLE = """\
+name: odrive_lifecycle
+description: ENABLE at 0, drive, DISABLE at 1.0 s, ENABLE again at 1.5 s, e-stop at 2.5 s
+phases:
+  - {name: drive, for_s: 3.0, twist: [0.3, 0.0, 0.0]}
+events:
+  - {at_s: 1.0, do: disable}
+  - {at_s: 1.5, do: enable}
+  - {at_s: 2.5, do: estop}
+expect:
+  - {name: active again, at_s: 2.4, controller_state: ACTIVE}
+  - {name: latched, controller_state: FAULT}
+"""
+
+
+def test_the_controllers_odrive_client_lifecycle_on_the_wire(tmp_path):
+    """ENABLE: Clear_Errors, Set_Controller_Mode(VELOCITY, PASSTHROUGH), Set_Axis_State(CLOSED_LOOP)
+    to every axis, one step per controller tick, in that order; Set_Input_Vel every tick;
+    DISABLE: Set_Axis_State(IDLE); the e-stop: Estop to every axis (after the client's brake ramp)."""
+    sc = tmp_path / "lifecycle.yaml"
+    sc.write_text(LIFECYCLE)
+    out = tmp_path / "run"
+    assert main(["run", str(CONFIG), "--out", str(out), "--no-plot", "--seed", "0", "--scenario", str(sc)]) == 0
+    cfg = odrive_cfg()
+    period = 1.0 / cfg.controller.loop_rate_hz
+    frames = _log_frames(out / "bus.log")
+    t0 = frames[0].timestamp - frames[0].timestamp % 1.0     # the log's epoch is the run's t = 0
+    ev = []   # (t, node, command, payload) of what the controller sent to the axes
+    for m in frames:
+        node, cmd = m.arbitration_id >> 5, m.arbitration_id & 0x1F
+        if node in {w.node_id for w in cfg.wheels} and cmd in (0x02, 0x07, 0x0B, 0x18):
+            ev.append((m.timestamp - t0, node, cmd, bytes(m.data)))
+    for w in cfg.wheels:
+        mine = [(t, cmd, d) for t, n, cmd, d in ev if n == w.node_id]
+        kinds = [(cmd, struct.unpack_from("<I", d)[0] if cmd == 0x07 else None) for _t, cmd, d in mine]
+        assert kinds == [(0x18, None), (0x0B, None), (0x07, CLOSED_LOOP),     # ENABLE
+                         (0x07, IDLE),                                       # DISABLE
+                         (0x18, None), (0x0B, None), (0x07, CLOSED_LOOP),     # ENABLE again
+                         (0x02, None)], kinds                                # the e-stop
+        t = [x[0] for x in mine]
+        assert t[1] - t[0] == pytest.approx(period, abs=1e-3) and t[2] - t[1] == pytest.approx(period, abs=1e-3)
+        assert 1.0 <= t[3] < 1.0 + 2 * period
+        assert 2.5 < t[7] < 2.5 + 1.0                                        # braked first, then Estop
+        assert struct.unpack("<II", mine[1][2]) == (2, 1)                    # VELOCITY_CONTROL, PASSTHROUGH
+        assert all(len(d) == 8 for _t, _c, d in mine)
+    vel = [m.timestamp - t0 for m in frames if m.arbitration_id == (cfg.wheels[0].node_id << 5 | 0x0D)]
+    gaps = np.diff(vel)
+    assert len(vel) >= 0.9 * 3.0 / period and np.median(gaps) == pytest.approx(period, abs=1e-4)

@@ -49,6 +49,10 @@ def report(cfg: RobotConfig) -> dict:
                         f"speed {slowest_motor:.1f} rad/s: setpoints near the limit cannot be reached")
     if budget.warning:
         warnings.append(budget.warning)
+    high = [w.node_id for w in cfg.wheels if w.node_id > 7]
+    if cfg.drivers.protocol == "odrive" and high:
+        warnings.append(f"ODrive node ids {', '.join(map(str, high))} > 7: ODrive's DBC (and PyPI odrive-can's "
+                        "ODriveCAN) enumerate axes 0..7 only; decode other ids with cantools' frame_id_mask=0x1F")
     return {
         "config": cfg.name,
         "description": cfg.description,
