@@ -118,3 +118,22 @@ def test_the_demos_odometry_on_odrive_is_as_good_as_on_the_holocart_profile(tmp_
     bound = float(np.spacing(np.float32(2048.0))) / 19.0 * 2 * math.pi * 0.05
     assert runs["odrive"] <= 1.1 * runs["holocart"] + bound, runs
     assert runs["holocart"] < 0.001 and runs["odrive"] < 0.001
+
+
+def test_the_odrive_table_in_the_readme_is_what_holocart_dbc_prints(capsys):
+    import re
+
+    readme = (ROOT / "README.md").read_text()
+    block = next(b for b in re.findall(r"```text\n(.*?)```", readme, flags=re.S)
+                 if "drivers.odrive.heartbeat_ms" in b)
+    assert main(["dbc", "--profile", "odrive"]) == 0
+    printed = {line.rstrip() for line in capsys.readouterr().out.splitlines()}
+    lines = [line.rstrip() for line in block.splitlines() if line.strip()]
+    assert len(lines) >= 15
+    assert [line for line in lines if line not in printed] == []
+    # and the section's numbers are the shipped robot's
+    assert "controller at 149 Hz at most" in readme and "(40.5 % worst case)" in readme
+    assert main(["check", str(ODRIVE), "--set", "bus.bitrate=250000"]) == 0
+    assert "controller.loop_rate_hz <= 149 Hz" in capsys.readouterr().out
+    assert main(["check", str(ODRIVE)]) == 0
+    assert "33.30..40.50" in capsys.readouterr().out

@@ -65,7 +65,7 @@ def describe(proto) -> list[dict[str, Any]]:
             sigs.append({
                 "name": sp.name,
                 "start": sp.start, "length": sp.length,
-                "byte_order": sp.byte_order, "signed": sp.is_signed,
+                "byte_order": sp.byte_order, "signed": sp.is_signed, "float": sp.is_float,
                 "dbc_layout": f"{sp.start}|{sp.length}@{1 if sp.byte_order == 'little_endian' else 0}"
                               f"{'-' if sp.is_signed else '+'}",
                 "bits": [min(bits), max(bits)],
@@ -124,7 +124,7 @@ def format_table(msgs: list[dict], layout: bool = False, comments: bool = False,
             lines.append(f"        {m['comment']}")
         rows = [("signal", "layout", "bits", "type", "scale", "offset", "range", "unit", "notes")]
         for s in m["signals"]:
-            typ = ("s" if s["signed"] else "u") + str(s["length"])
+            typ = ("f" if s.get("float") else "s" if s["signed"] else "u") + str(s["length"])
             rng = f"[{_num(s['minimum'])} .. {_num(s['maximum'])}]"
             notes = []
             if s["choices"]:
