@@ -132,7 +132,8 @@ def test_the_odrive_table_in_the_readme_is_what_holocart_dbc_prints(capsys):
     assert len(lines) >= 15
     assert [line for line in lines if line not in printed] == []
     # and the section's numbers are the shipped robot's
-    assert "controller at 149 Hz at most" in readme and "(40.5 % worst case)" in readme
+    flat = " ".join(readme.split())
+    assert "controller at 149 Hz at most" in flat and "(40.5 % worst case)" in flat
     assert main(["check", str(ODRIVE), "--set", "bus.bitrate=250000"]) == 0
     assert "controller.loop_rate_hz <= 149 Hz" in capsys.readouterr().out
     assert main(["check", str(ODRIVE)]) == 0
