@@ -167,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
             return 2
         from holocart.firmware.config import OdriveConfig
 
-        defaults = OdriveConfig(firmware=fw)
+        defaults = OdriveConfig.model_validate({"firmware": fw})
         codecs = []
         for name, t in cansimple.templates(fw).items():
             c = t.moved(cansimple.frame_id(node, t.frame_id))
