@@ -464,6 +464,22 @@ class RobotConfig(ConfigModel):
         return self
 
     @model_validator(mode="after")
+    def _odrive_feedback(self) -> "RobotConfig":
+        # the controller supervises ODrive axes by their cyclic heartbeat and encoder estimates
+        if self.drivers.protocol != "odrive":
+            return self
+        o = self.drivers.odrive
+        for name in ("heartbeat_ms", "encoder_ms"):
+            if getattr(o, name) <= 0:
+                raise FieldError(("drivers", "odrive", name), "must be > 0: the controller supervises the axes by "
+                                 "their heartbeat and reads their encoder estimates")
+        if o.encoder_ms / 1000.0 >= self.controller.feedback_timeout_s:
+            raise FieldError(("controller", "feedback_timeout_s"),
+                             f"must be longer than the axes' encoder period (drivers.odrive.encoder_ms "
+                             f"{o.encoder_ms}), got {self.controller.feedback_timeout_s:g}")
+        return self
+
+    @model_validator(mode="after")
     def _plant_step(self) -> "RobotConfig":
         # the drivers sample the plant once per period: a longer step holds the wheel speeds
         # still over several driver ticks and the velocity loops go unstable

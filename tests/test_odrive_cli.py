@@ -138,3 +138,20 @@ def test_the_odrive_table_in_the_readme_is_what_holocart_dbc_prints(capsys):
     assert "controller.loop_rate_hz <= 149 Hz" in capsys.readouterr().out
     assert main(["check", str(ODRIVE)]) == 0
     assert "33.30..40.50" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("sets, expected", [
+    (["drivers.odrive.firmware=0.7"], "drivers.odrive.firmware: must be one of '0.5' or '0.6', got 0.7"),
+    (["wheels.0.node_id=63"], "wheels[0].node_id: node id 63 is not an ODrive node id (0..62; 63 is the broadcast id)"),
+    (["drivers.odrive.heartbeat_ms=0"], "drivers.odrive.heartbeat_ms: must be > 0: the controller supervises"),
+    (["drivers.odrive.encoder_ms=60"], ":42: controller.feedback_timeout_s: must be longer than the axes' encoder "
+                                       "period (drivers.odrive.encoder_ms 60), got 0.05"),
+    (["drivers.odrive.firmware=0.5", "drivers.odrive.torques_ms=10"],
+     "drivers.odrive.torques_ms: firmware 0.5 has no such message"),
+])
+def test_bad_odrive_settings_are_one_line_errors(capsys, sets, expected):
+    for cmd in ("check", "run"):
+        args = [cmd, str(ODRIVE)] + [a for s in sets for a in ("--set", s)]
+        assert main(args + (["--no-plot", "--out", "/nonexistent/never-written"] if cmd == "run" else [])) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and expected in err[0] and err[0].startswith(f"holocart: {ODRIVE}"), err
