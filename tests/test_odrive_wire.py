@@ -37,15 +37,17 @@ def _log_frames(path) -> list[can.Message]:
     return list(can.CanutilsLogReader(str(path)))
 
 
-def test_every_frame_of_an_odrive_robot_run_decodes_strictly_with_odrives_dbc(tmp_path):
+@pytest.mark.parametrize("fw", ["0.6", "0.5"])
+def test_every_frame_of_an_odrive_robot_run_decodes_strictly_with_odrives_dbc(tmp_path, fw):
     out = tmp_path / "run"
-    code = main(["run", str(CONFIG), "--out", str(out), "--no-plot", "--seed", "0",
+    code = main(["run", str(CONFIG), "--out", str(out), "--no-plot", "--seed", "0", "--set",
+                 f"drivers.odrive.firmware={fw}",
                  "--scenario", str(ROOT / "configs" / "scenarios" / "estop_recover.yaml")])
     assert code == 0
     cfg = odrive_cfg()
     host = {c.frame_id: c for c in host_protocol(cfg.host_id_base)}
     nodes = {w.node_id for w in cfg.wheels}
-    db = peer_db()
+    db = peer_db(fw)
     names: dict[str, int] = {}
     frames = _log_frames(out / "bus.log")
     assert len(frames) > 3_000
@@ -54,6 +56,11 @@ def test_every_frame_of_an_odrive_robot_run_decodes_strictly_with_odrives_dbc(tm
             host[m.arbitration_id].decode(bytes(m.data))     # holocart's own host frames
             continue
         assert m.arbitration_id >> 5 in nodes, hex(m.arbitration_id)   # nothing else on the wire
+        if fw == "0.5" and m.arbitration_id & 0x1F == 0x02:
+            # Estop: handled by 0.5 firmware (can_simple.cpp) but missing from ODrive's 0.5.6 DBC
+            assert bytes(m.data) == bytes(8)
+            names["Estop"] = names.get("Estop", 0) + 1
+            continue
         msg = db.get_message_by_frame_id(m.arbitration_id)
         assert m.dlc == len(m.data) == 8, msg.name          # (Clear_Errors and Estop padded)
         msg.decode(bytes(m.data), allow_truncated=False)     # strict (the excess of the padded ones ignored)
