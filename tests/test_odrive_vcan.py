@@ -178,3 +178,73 @@ def test_a_python_can_client_drives_the_emulated_odrives_on_vcan0(vcan_channel, 
         idle = [t for t, fid, d in frames if d is not None and fid == (n << 5 | 0x01) and
                 struct.unpack("<IB", d[:5]) == (0x0100_0000, 1)]
         assert idle and min(idle) > last_fed + WATCHDOG_S - 0.02, (n, last_fed, idle[:1])
+
+
+def test_holocart_controller_drives_the_emulated_odrives_on_vcan0(vcan_channel, tmp_path):
+    """The second rehearsal on vcan0: `holocart controller` and `holocart drivers` with the ODrive
+    robot as two processes, `holocart twist` as a third: the controller arms every axis, streams
+    Set_Input_Vel at the inverse kinematics' turns/s and the axes follow."""
+    from holocart.bus.hostframes import host_protocol
+    from holocart.firmware.config import load_robot
+
+    sets = SETS + ["controller.loop_rate_hz=100", "controller.feedback_timeout_s=0.2",
+                   "controller.odometry_rate_hz=50", "controller.state_rate_hz=20"]
+    args = [a for s in sets for a in ("--set", s)] + ["--spin-us", "0", "--max-gap-ms", "20"]
+    cfg = load_robot(CONFIG, sets)
+    nodes = [w.node_id for w in cfg.wheels]
+    twist = (0.3, 0.0, 0.0)
+    want = [(-1 if w.inverted else 1) * v * cfg.wheel_motor(i).gear_ratio / (2 * 3.141592653589793)
+            for i, (w, v) in enumerate(zip(cfg.wheels, cfg.kinematics().ik(*twist)))]
+    state = host_protocol(cfg.host_id_base)["ControllerState"]
+    cap_path = tmp_path / "capture.log"
+    procs: dict[str, subprocess.Popen] = {}
+    logs = {n: tmp_path / f"{n}.log" for n in ("candump", "drivers", "controller")}
+    bus = f"socketcan:{vcan_channel}"
+    try:
+        with open(cap_path, "wb") as out, open(logs["candump"], "wb") as err:
+            procs["candump"] = subprocess.Popen([can_utils("candump"), "-L", vcan_channel], stdout=out, stderr=err)
+        for name in ("drivers", "controller"):
+            with open(logs[name], "wb") as log:
+                procs[name] = subprocess.Popen(_holocart() + [name, str(CONFIG), "--bus", bus] + args,
+                                               stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+        # both up: the axes' heartbeats and the controller's state on the wire
+        end = time.monotonic() + DEADLINE_S
+        while not ({n << 5 | 0x01 for n in nodes} | {state.frame_id}) <= {f for _t, f, _d in _capture(cap_path)}:
+            for name in ("drivers", "controller"):
+                assert procs[name].poll() is None, logs[name].read_text()[-3000:]
+            assert time.monotonic() < end, "the nodes did not come up"
+            time.sleep(0.1)
+        r = subprocess.run(_holocart() + ["twist", *map(str, twist), "--for", "3", "--bus", bus, "--config", str(CONFIG)],
+                           capture_output=True, text=True, timeout=DEADLINE_S, cwd=ROOT)
+        assert r.returncode == 0, r.stderr
+        for name in ("controller", "drivers"):
+            procs[name].send_signal(signal.SIGTERM)
+            assert procs[name].wait(timeout=30) == 0, logs[name].read_text()[-3000:]
+        procs["candump"].send_signal(signal.SIGINT)
+        procs["candump"].wait(timeout=10)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    frames = _capture(cap_path)
+    db = peer_db()
+    twists = [t for t, fid, d in frames if fid == host_protocol(cfg.host_id_base)["TwistCommand"].frame_id]
+    t0, t1 = min(twists), max(twists)
+    active = [state.decode(d)["state"] for t, fid, d in frames if fid == state.frame_id and t0 + 0.5 < t < t1]
+    assert active and all(s == 1 for s in active), active[:5]          # ACTIVE throughout
+    for n, v in zip(nodes, want):
+        hb = [struct.unpack("<IB", d[:5]) for t, fid, d in frames if fid == (n << 5 | 0x01) and t0 + 0.5 < t < t1]
+        assert hb and all(h == (0, 8) for h in hb), (n, hb[:3])         # armed, no error
+        sp = [(t, d) for t, fid, d in frames if fid == (n << 5 | 0x0D) and t1 - 1.0 < t < t1]
+        assert sp and all(len(d) == 8 for _t, d in sp)
+        for _t, d in sp:
+            db.get_message_by_frame_id(n << 5 | 0x0D).decode(d, allow_truncated=False)
+            assert struct.unpack("<ff", d)[0] == pytest.approx(v, rel=1e-3)     # the IK's turns/s
+        est = [struct.unpack("<ff", d)[1] for t, fid, d in frames if fid == (n << 5 | 0x09) and t1 - 1.0 < t < t1]
+        assert est and sum(est) / len(est) == pytest.approx(v, rel=0.1), n
+    # what the controller sent the axes: every frame 8 bytes, strict with ODrive's DBC
+    for _t, fid, d in frames:
+        if d is not None and fid >> 5 in nodes and fid & 0x1F in (0x02, 0x07, 0x0B, 0x0D, 0x18):
+            assert len(d) == 8
+            db.get_message_by_frame_id(fid).decode(d, allow_truncated=False)
