@@ -18,9 +18,12 @@ receive handler stores.
   category-1 stop, the axes then latched (ESTOP_REQUESTED) until RESET. Without it, Estop at
   once (category 0). QUICK_STOP (an id clash: another node sends the client's frames): the same
   ramp, then Set_Axis_State(IDLE) to every axis once the wheels are at rest. An axis the other
-  node goes on commanding after the stop began cannot be held (an armed ODrive obeys any
-  master): it gets Set_Axis_State(IDLE) at once, and a disarmed axis ignores every setpoint until
-  ENABLE; its wheel rolls with the robot the other wheels brake.
+  node goes on commanding after the stop began cannot be held by Set_Input_Vel (an armed ODrive
+  obeys any master): it is switched to torque control at zero torque with its velocity limit at
+  the zero band (Set_Controller_Mode, Set_Limits, Set_Input_Torque every tick), which ODrive's
+  torque-mode velocity limiter turns into a brake the other sender's velocities do not steer;
+  the next ENABLE restores velocity control and the velocity limit (RESTORE_VEL_LIMIT). A
+  disarmed axis ignores every setpoint until ENABLE.
 - In: Heartbeat (state, Axis_Error), Get_Encoder_Estimates (positions as float32 turns,
   differenced in float64 by the odometry: the error stays within one float32 step of the last
   value instead of growing), Get_Iq (current, when the axes send it). Supervision: a heartbeat
@@ -50,7 +53,7 @@ from holocart.firmware.controller.lifecycle import DriverCommand
 from holocart.firmware.driver.lifecycle import DriverState
 from holocart.firmware.driver.stop_ramp import STOP_SETTLE_S, StopRamp
 from holocart.firmware.errors import ProtocolError
-from holocart.firmware.profiles.odrive.driver import CLOSED_LOOP, IDLE, PASSTHROUGH, VELOCITY_CONTROL
+from holocart.firmware.profiles.odrive.driver import CLOSED_LOOP, IDLE, PASSTHROUGH, TORQUE_CONTROL, VELOCITY_CONTROL
 from holocart.firmware.profiles.odrive.units import AxisUnits
 
 if TYPE_CHECKING:
@@ -64,6 +67,9 @@ __all__ = ["OdriveDriverClient", "HEARTBEAT_PERIODS", "STOP_ZERO_BAND_RAD_S", "S
 HEARTBEAT_PERIODS = 3.0
 #: a wheel within this speed of zero is at rest (the end of the client's stop ramp)
 STOP_ZERO_BAND_RAD_S = 0.05
+#: after an axis was braked in torque control, ENABLE sets its velocity limit to this multiple of
+#: the wheel speed limit (drivers.max_speed_rad_s, or controller.max_wheel_speed_rad_s)
+RESTORE_VEL_LIMIT = 1.25
 _ESTOP, _QUICK = "estop", "quick_stop"
 
 
@@ -122,6 +128,21 @@ class OdriveDriverClient:
         idle = [command(c["Set_Axis_State"], Axis_Requested_State=IDLE) for c in codecs]
         self._estop_frames = [command(cansimple.padded(c["Estop"])) for c in codecs]
         self._idle_frames = idle
+        # the brake for an axis another master goes on commanding (see send_setpoints): torque
+        # control at zero torque under a velocity limit of the zero band, which ODrive's torque
+        # mode enforces with vel_gain (a viscous brake that Set_Input_Vel cannot steer); ENABLE
+        # afterwards restores velocity control and the limits of RESTORE_VEL_LIMIT
+        self._torque0 = [command(c["Set_Input_Torque"], Input_Torque=0.0) for c in codecs]
+        self._brake = [[command(c["Set_Controller_Mode"], Control_Mode=TORQUE_CONTROL, Input_Mode=PASSTHROUGH),
+                        command(c["Set_Limits"], Velocity_Limit=u.turns_per_rad * STOP_ZERO_BAND_RAD_S,
+                                Current_Limit=float(cfg.wheel_motor(i).current_limit_a)),
+                        self._torque0[i]]
+                       for i, (c, u) in enumerate(zip(codecs, self.units))]
+        top = cfg.drivers.max_speed_rad_s or cfg.controller.max_wheel_speed_rad_s
+        self._restore = [command(c["Set_Limits"], Velocity_Limit=RESTORE_VEL_LIMIT * top * u.turns_per_rad,
+                                 Current_Limit=float(cfg.wheel_motor(i).current_limit_a))
+                         for i, (c, u) in enumerate(zip(codecs, self.units))]
+        self._braked: set[int] = set()         # axes braked so, until the next ENABLE
         #: what each lifecycle command sends: steps, one per tick, each to every axis
         self._steps: dict[DriverCommand, tuple[list[tuple[MessageCodec, list[float]]], ...]] = {
             DriverCommand.ENABLE: (cl, mode, arm),
@@ -156,7 +177,6 @@ class OdriveDriverClient:
         #: per axis: when another node last sent one of the client's frames to it (-inf: never)
         self._clash_at = [-math.inf] * n
         self._stop_at = -math.inf              # when the stop in progress began
-        self._released: set[int] = set()       # axes a quick stop disarmed at once (see send_setpoints)
         self._slot_of = {cod.frame_id: slot for slot, c in enumerate(codecs) for cod in c.values()
                          if not cansimple.from_odrive(cod)}
         self._last_tx: float | None = None
@@ -217,7 +237,6 @@ class OdriveDriverClient:
     def _start_stop(self, kind: str) -> None:
         if self._stop is None:
             self._stop_at = self.ctl.rx_now
-            self._released.clear()
             fb = self.ctl.feedback
             for slot, ramp in enumerate(self._ramps):
                 ramp.start(fb.speed[slot])
@@ -257,14 +276,17 @@ class OdriveDriverClient:
                 t, ff = ramp.step(dt)
                 if stop == _QUICK and self._clash_at[slot] > self._stop_at + self.ctl.period_s:
                     # another node goes on commanding this axis: an armed ODrive obeys any
-                    # master, so it is disarmed now (it then ignores every setpoint) and its
-                    # wheel rolls with the robot the others brake
-                    if slot not in self._released:
-                        self._released.add(slot)
-                        cod, vals0 = self._idle_frames[slot]
+                    # master's Set_Input_Vel, so the axis is braked in torque control instead
+                    if slot not in self._braked:
+                        self._braked.add(slot)
+                        self._send_all(self._brake[slot], now)
+                        log.info("%s: ODrive node %d goes on hearing another master: braked in torque control",
+                                 self.ctl.name, self.nodes[slot])
+                    else:
+                        cod, vals0 = self._torque0[slot]
                         send(cod, vals0, now)
-                        log.info("%s: ODrive node %d goes on hearing another master: IDLE", self.ctl.name,
-                                 self.nodes[slot])
+                    if not ramp.done(fb.speed[slot], now):
+                        done = False
                     continue
                 if t != 0.0 or not ramp.done(fb.speed[slot], now):
                     done = False
@@ -292,5 +314,8 @@ class OdriveDriverClient:
             if cmd in (DriverCommand.ENABLE, DriverCommand.DISABLE) or (
                     cmd == DriverCommand.CLEAR_ERRORS and self._stop == _ESTOP):
                 self._stop = None     # a new lifecycle command ends a stop in progress
+            if cmd == DriverCommand.ENABLE and self._braked:
+                self._queue.append([self._restore[i] for i in sorted(self._braked)])
+                self._braked.clear()
             self._queue.extend(self._steps[cmd])
         self._next_step(now)
