@@ -242,3 +242,60 @@ def test_the_controllers_odrive_client_lifecycle_on_the_wire(tmp_path):
     vel = [m.timestamp - t0 for m in frames if m.arbitration_id == (cfg.wheels[0].node_id << 5 | 0x0D)]
     gaps = np.diff(vel)
     assert len(vel) >= 0.9 * 3.0 / period and np.median(gaps) == pytest.approx(period, abs=1e-4)
+
+
+SPOOFED = """\
+name: odrive_spoofed_axis
+description: another node streams Set_Input_Vel to wheel 0 from 1.0 s to 2.0 s; RESET and ENABLE at 2.5 s
+phases:
+  - {name: drive, for_s: 4.0, twist: [0.4, 0.0, 0.0]}
+events:
+  - {at_s: 1.0, do: inject, setpoint_rad_s: 10.0, wheels: [0], period_s: 0.01, for_s: 1.0}
+  - {at_s: 2.5, do: reset}
+  - {at_s: 2.5, do: enable}
+expect:
+  - {name: the clash latches, at_s: 1.05, controller_state: FAULT}
+  - {name: back, controller_state: ACTIVE}
+"""
+
+
+def test_an_axis_another_master_keeps_commanding_is_braked_in_torque_control_then_restored(tmp_path):
+    sc = tmp_path / "spoofed.yaml"
+    sc.write_text(SPOOFED)
+    out = tmp_path / "run"
+    assert main(["run", str(CONFIG), "--out", str(out), "--no-plot", "--seed", "0", "--scenario", str(sc)]) == 0
+    cfg = odrive_cfg()
+    # every wheel at rest under the spoofed stream (from 0.7 s after it began until the RESET)
+    import csv
+
+    rows = [r for r in csv.DictReader((out / "telemetry.csv").open()) if 1.7 <= float(r["t"]) < 2.5]
+    speeds = [abs(float(r[f"true_wheel_speeds.{w.name}"])) for r in rows for w in cfg.wheels]
+    assert rows and max(speeds) < 0.05, max(speeds)
+    frames = _log_frames(out / "bus.log")
+    t0 = frames[0].timestamp - frames[0].timestamp % 1.0
+    node = cfg.wheels[0].node_id
+    mine = [(m.timestamp - t0, m.arbitration_id & 0x1F, bytes(m.data)) for m in frames
+            if m.arbitration_id >> 5 == node and m.arbitration_id & 0x1F in (0x07, 0x0B, 0x0E, 0x0F)]
+    brake = [(t, c, d) for t, c, d in mine if 1.0 < t < 2.5]
+    modes = [struct.unpack("<II", d) for _t, c, d in brake if c == 0x0B]
+    assert modes == [(1, 1)]                                   # TORQUE_CONTROL, PASSTHROUGH, once
+    lim = [struct.unpack("<ff", d) for _t, c, d in brake if c == 0x0F]
+    assert len(lim) == 1 and 0 < lim[0][0] < 0.2 and lim[0][1] == pytest.approx(8.0)   # the zero band
+    torques = [struct.unpack("<f", d[:4])[0] for _t, c, d in brake if c == 0x0E]
+    assert len(torques) > 10 and set(torques) == {0.0}
+    idle = [t for t, c, d in brake if c == 0x07 and struct.unpack_from("<I", d)[0] == IDLE]
+    assert len(idle) == 1                                      # released once the wheels were at rest
+    # the other axes were never put in torque control
+    others = [m for m in frames if m.arbitration_id >> 5 != node and m.arbitration_id & 0x1F == 0x0B
+              and struct.unpack("<II", bytes(m.data))[0] != 2]
+    assert others == []
+    # ENABLE after RESET: the velocity limit restored, velocity control, closed loop, in that order
+    after = [(c, d) for t, c, d in mine if t >= 2.5]
+    kinds = [c for c, _d in after]
+    i = kinds.index(0x0F)
+    assert all(c == 0x07 and struct.unpack_from("<I", d)[0] == IDLE for c, d in after[:i])   # RESET's
+    after = after[i:]
+    assert kinds[i:i + 3] == [0x0F, 0x0B, 0x07] and struct.unpack_from("<I", after[2][1])[0] == CLOSED_LOOP
+    vel_limit = struct.unpack("<ff", after[0][1])[0]
+    assert vel_limit == pytest.approx(1.25 * 25.0 * TURNS_PER_RAD, rel=1e-6)
+    assert struct.unpack("<II", after[1][1]) == (2, 1)
