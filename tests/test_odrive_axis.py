@@ -316,3 +316,59 @@ def test_frames_of_other_nodes_neither_command_nor_feed_an_axis():
         b.run(0.05)
     assert b.last_heartbeat(0)[1:3] == (WATCHDOG_06, IDLE)
     b.close()
+
+
+def test_wheel_turns_unit_counts_the_wheel_not_the_motor():
+    b = AxisBench(odrive_cfg("drivers.odrive.unit=wheel_turns"))
+    b.run(0.01)
+    arm_all(b)
+    for w in b.cfg.wheels:
+        b.set_vel(w.node_id, -0.5 if w.inverted else 0.5)      # half a wheel turn per second
+    b.run(2.0)
+    truth = b.plant.truth()
+    for i, w in enumerate(b.cfg.wheels):
+        _t, pos, vel = b.encoder(w.node_id)[-1]
+        assert vel == pytest.approx(-0.5 if w.inverted else 0.5, rel=0.02)
+        assert truth.wheel_speeds[i] == pytest.approx(math.pi, rel=0.02)     # 0.5 turn/s = π rad/s
+    b.close()
+
+
+def test_startup_closed_loop_arms_at_power_up_and_after_a_reboot():
+    b = AxisBench(odrive_cfg("drivers.odrive.startup_closed_loop=true"))
+    b.run(0.15)
+    assert all(b.last_heartbeat(w.node_id)[1:3] == (0, CLOSED_LOOP) for w in b.cfg.wheels)
+    b.set_state(0, IDLE)
+    b.run(0.15)
+    assert b.last_heartbeat(0)[2] == IDLE
+    b.send(fid(0, REBOOT), b"\x00")
+    b.run(0.15)
+    assert b.last_heartbeat(0)[1:3] == (0, CLOSED_LOOP)
+    b.close()
+
+
+def test_a_new_request_cancels_a_running_calibration(bench):
+    bench.set_state(0, FULL_CAL)
+    bench.run(0.3)
+    assert bench.last_heartbeat(0)[2:4] == (FULL_CAL, BUSY)
+    bench.set_state(0, IDLE)
+    bench.run(0.15)
+    assert bench.last_heartbeat(0)[2:4] == (IDLE, 2)              # CANCELLED
+    bench.set_state(0, CLOSED_LOOP)
+    bench.run(0.15)
+    assert bench.last_heartbeat(0)[2:4] == (CLOSED_LOOP, SUCCESS)
+
+
+@pytest.mark.parametrize("fw", ["0.6", "0.5"])
+def test_a_state_the_emulation_does_not_have_is_refused_as_the_firmware_does(fw):
+    b = AxisBench(odrive_cfg(f"drivers.odrive.firmware={fw}"))
+    b.run(0.01)
+    b.set_state(0, 11)                                           # HOMING
+    b.run(0.15)
+    m = [m for m in b.rx if m.arbitration_id == fid(0, HEARTBEAT)][-1]
+    v = peer_db(fw).get_message_by_frame_id(m.arbitration_id).decode(m.data)
+    assert str(v["Axis_State"]) == "IDLE"
+    if fw == "0.6":
+        assert str(v["Procedure_Result"]) == "INVALID_STATE" and str(v["Axis_Error"]) == "NONE"
+    else:
+        assert str(v["Axis_Error"]) == "INVALID_STATE"           # 0.5: the axis error
+    b.close()
