@@ -54,6 +54,9 @@ def test_check_prints_the_id_map_and_the_odrive_bus_load(capsys):
     assert "  0x000..0x01F  drivers  ODrive node 0 (front_left)" in out
     assert "  0x7E0..0x7FF  reserved ODrive broadcast node 0x3F (address discovery)" in out
     assert "no id collisions" in out
+    # what controller rate fits, here and at ODrive 0.5's default bitrate
+    assert ("controller.loop_rate_hz up to 473 Hz keeps the worst case within 70 % at 500000 bit/s; at ODrive "
+            "0.5's default 250000 bit/s, up to 149 Hz") in out
 
 
 def test_check_says_what_controller_rate_fits_odrives_250_kbit_default(capsys):

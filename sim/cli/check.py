@@ -14,6 +14,9 @@ import math
 
 from holocart.firmware.config import RobotConfig, load_robot
 
+#: ODrive 0.5 firmware's default CAN bitrate (Firmware/communication/can/odrive_can.hpp)
+ODRIVE_05_BITRATE = 250_000
+
 
 def add_arguments(p) -> None:
     p.add_argument("config", help="robot YAML file, e.g. configs/mecanum4.yaml")
@@ -49,6 +52,15 @@ def report(cfg: RobotConfig) -> dict:
                         f"speed {slowest_motor:.1f} rad/s: setpoints near the limit cannot be reached")
     if budget.warning:
         warnings.append(budget.warning)
+    fits = None
+    if cfg.drivers.protocol == "odrive":
+        from holocart.bus.budget import WARN_PCT, fitting_rate_hz
+
+        slow = cfg.model_copy(update={"bus": cfg.bus.model_copy(update={"bitrate": ODRIVE_05_BITRATE})})
+        fits = {"pct": WARN_PCT, "bitrate": budget.bitrate,
+                "loop_rate_hz": fitting_rate_hz(budget, "controller.loop_rate_hz", WARN_PCT),
+                "odrive_05_bitrate": ODRIVE_05_BITRATE,
+                "odrive_05_loop_rate_hz": fitting_rate_hz(static_budget(slow), "controller.loop_rate_hz", WARN_PCT)}
     high = [w.node_id for w in cfg.wheels if w.node_id > 7]
     if cfg.drivers.protocol == "odrive" and high:
         warnings.append(f"ODrive node ids {', '.join(map(str, high))} > 7: ODrive's DBC (and PyPI odrive-can's "
@@ -67,6 +79,7 @@ def report(cfg: RobotConfig) -> dict:
         "worst_direction": {"angle_deg": math.degrees(dirs.worst_angle), "speed_m_s": dirs.worst_speed},
         "best_direction": {"angle_deg": math.degrees(dirs.best_angle), "speed_m_s": dirs.best_speed},
         "bus_budget": dataclasses.asdict(budget),
+        "odrive_rate_fit": fits,
         "id_map": dataclasses.asdict(id_map(cfg)),
         "warnings": warnings,
     }
@@ -92,7 +105,12 @@ def format_report(r: dict, budget_text: str) -> str:
                   f"vx {t['vx_m_s']:.3f} m/s, vy {t['vy_m_s']:.3f} m/s, wz {t['wz_rad_s']:.3f} rad/s",
               f"worst direction {r['worst_direction']['angle_deg']:+.1f}° at "
               f"{r['worst_direction']['speed_m_s']:.3f} m/s; best {r['best_direction']['angle_deg']:+.1f}° at "
-              f"{r['best_direction']['speed_m_s']:.3f} m/s", "", budget_text]
+              f"{r['best_direction']['speed_m_s']:.3f} m/s", "", budget_text.rstrip("\n")]
+    f = r.get("odrive_rate_fit")
+    if f:
+        lines.append(f"controller.loop_rate_hz up to {int(f['loop_rate_hz'])} Hz keeps the worst case within "
+                     f"{f['pct']:.0f} % at {f['bitrate']} bit/s; at ODrive 0.5's default {f['odrive_05_bitrate']} "
+                     f"bit/s, up to {int(f['odrive_05_loop_rate_hz'])} Hz")
     for w in r["warnings"]:
         if f"warning: {w}" not in budget_text:  # the budget table prints its own
             lines.append(f"warning: {w}")
