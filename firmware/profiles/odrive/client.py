@@ -7,8 +7,9 @@ receive handler stores.
   Set_Axis_State(CLOSED_LOOP_CONTROL), as odrive_ros2_control activates an axis, one step per
   tick (frames queued together go out lowest id first on a bus that arbitrates, and
   Set_Axis_State's id is below Clear_Errors'); the heartbeat's state then says when it is armed
-  (supervision gives it `drivers.odrive.arm_timeout_s`, below). DISABLE: Set_Axis_State(IDLE). CLEAR_ERRORS (the
-  controller's RESET): Clear_Errors. Lifecycle commands keep their order, one step a tick.
+  (supervision gives it `drivers.odrive.arm_timeout_s`, below). DISABLE: Set_Axis_State(IDLE).
+  CLEAR_ERRORS (the controller's RESET): Clear_Errors. Lifecycle commands keep their order, one
+  step a tick.
 - Every tick, one Set_Input_Vel per axis (velocity in the axis' turns/s, the feed-forward torque
   at the motor shaft, the wheel's `inverted` flag applied): it also feeds the axis' watchdog.
 - E-stop: an ODrive's Estop disarms at once and the wheel coasts, so with
@@ -51,7 +52,7 @@ from holocart.bus.hostframes import host_protocol
 from holocart.firmware.config import RobotConfig
 from holocart.firmware.controller.lifecycle import DriverCommand
 from holocart.firmware.driver.lifecycle import DriverState
-from holocart.firmware.driver.stop_ramp import STOP_SETTLE_S, StopRamp
+from holocart.firmware.driver.stop_ramp import StopRamp
 from holocart.firmware.errors import ProtocolError
 from holocart.firmware.profiles.odrive.driver import CLOSED_LOOP, IDLE, PASSTHROUGH, TORQUE_CONTROL, VELOCITY_CONTROL
 from holocart.firmware.profiles.odrive.units import AxisUnits
@@ -61,7 +62,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-__all__ = ["OdriveDriverClient", "HEARTBEAT_PERIODS", "STOP_ZERO_BAND_RAD_S", "STOP_SETTLE_S"]
+__all__ = ["OdriveDriverClient", "HEARTBEAT_PERIODS", "STOP_ZERO_BAND_RAD_S", "RESTORE_VEL_LIMIT"]
 
 #: a heartbeat older than this many heartbeat periods means the axis is silent
 HEARTBEAT_PERIODS = 3.0
