@@ -250,6 +250,7 @@ class MotionController(Node):
         self.estops += 1
         self._void_pending()
         self._enter_fault(_F_ESTOP, self._rx_now)
+        self.client.on_estop(self._rx_now)
 
     def _void_pending(self) -> None:
         """A latch inside the handler: the commands and the twist received before it are void."""
@@ -266,6 +267,9 @@ class MotionController(Node):
             self._drv_tx.extend(TRANSITIONS[(self._state, ControllerEvent.ID_CLASH)].drivers)
         self._void_pending()      # a RESET before it in this poll must not clear the latch
         self._enter_fault(_F_CLASH, self._rx_now)
+        hook = getattr(self.client, "on_id_clash", None)   # (optional: a client that wants to know whom)
+        if hook is not None:
+            hook(frame_id, self._rx_now)
 
     # ============================================================================================
     # transitions

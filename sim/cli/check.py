@@ -1,7 +1,8 @@
 """holocart check CONFIG: what a robot engineer wants to see before powering up.
 
 Wheels table, the Jacobian J with its rank and condition number, top speeds along x, y and yaw
-at the wheel-speed limit, the worst and best translation directions, and the static bus budget.
+at the wheel-speed limit, the worst and best translation directions, the static bus budget of the
+drivers' protocol and the CAN id map (host frames, the drivers' ids, reserved ranges).
 Exit 0 when the config is valid, 2 with a one-line error otherwise.
 """
 
@@ -12,6 +13,9 @@ import json
 import math
 
 from holocart.firmware.config import RobotConfig, load_robot
+
+#: ODrive 0.5 firmware's default CAN bitrate (Firmware/communication/can/odrive_can.hpp)
+ODRIVE_05_BITRATE = 250_000
 
 
 def add_arguments(p) -> None:
@@ -24,6 +28,7 @@ def add_arguments(p) -> None:
 def report(cfg: RobotConfig) -> dict:
     """Everything `check` prints, as plain data."""
     from holocart.bus.budget import static_budget
+    from holocart.bus.idmap import id_map
 
     kin = cfg.kinematics()
     limit = cfg.controller.max_wheel_speed_rad_s
@@ -47,6 +52,19 @@ def report(cfg: RobotConfig) -> dict:
                         f"speed {slowest_motor:.1f} rad/s: setpoints near the limit cannot be reached")
     if budget.warning:
         warnings.append(budget.warning)
+    fits = None
+    if cfg.drivers.protocol == "odrive":
+        from holocart.bus.budget import WARN_PCT, fitting_rate_hz
+
+        slow = cfg.model_copy(update={"bus": cfg.bus.model_copy(update={"bitrate": ODRIVE_05_BITRATE})})
+        fits = {"pct": WARN_PCT, "bitrate": budget.bitrate,
+                "loop_rate_hz": fitting_rate_hz(budget, "controller.loop_rate_hz", WARN_PCT),
+                "odrive_05_bitrate": ODRIVE_05_BITRATE,
+                "odrive_05_loop_rate_hz": fitting_rate_hz(static_budget(slow), "controller.loop_rate_hz", WARN_PCT)}
+    high = [w.node_id for w in cfg.wheels if w.node_id > 7]
+    if cfg.drivers.protocol == "odrive" and high:
+        warnings.append(f"ODrive node ids {', '.join(map(str, high))} > 7: ODrive's DBC (and PyPI odrive-can's "
+                        "ODriveCAN) enumerate axes 0..7 only; decode other ids with cantools' frame_id_mask=0x1F")
     return {
         "config": cfg.name,
         "description": cfg.description,
@@ -61,6 +79,8 @@ def report(cfg: RobotConfig) -> dict:
         "worst_direction": {"angle_deg": math.degrees(dirs.worst_angle), "speed_m_s": dirs.worst_speed},
         "best_direction": {"angle_deg": math.degrees(dirs.best_angle), "speed_m_s": dirs.best_speed},
         "bus_budget": dataclasses.asdict(budget),
+        "odrive_rate_fit": fits,
+        "id_map": dataclasses.asdict(id_map(cfg)),
         "warnings": warnings,
     }
 
@@ -85,7 +105,12 @@ def format_report(r: dict, budget_text: str) -> str:
                   f"vx {t['vx_m_s']:.3f} m/s, vy {t['vy_m_s']:.3f} m/s, wz {t['wz_rad_s']:.3f} rad/s",
               f"worst direction {r['worst_direction']['angle_deg']:+.1f}° at "
               f"{r['worst_direction']['speed_m_s']:.3f} m/s; best {r['best_direction']['angle_deg']:+.1f}° at "
-              f"{r['best_direction']['speed_m_s']:.3f} m/s", "", budget_text]
+              f"{r['best_direction']['speed_m_s']:.3f} m/s", "", budget_text.rstrip("\n")]
+    f = r.get("odrive_rate_fit")
+    if f:
+        lines.append(f"controller.loop_rate_hz up to {int(f['loop_rate_hz'])} Hz keeps the worst case within "
+                     f"{f['pct']:.0f} % at {f['bitrate']} bit/s; at ODrive 0.5's default {f['odrive_05_bitrate']} "
+                     f"bit/s, up to {int(f['odrive_05_loop_rate_hz'])} Hz")
     for w in r["warnings"]:
         if f"warning: {w}" not in budget_text:  # the budget table prints its own
             lines.append(f"warning: {w}")
@@ -94,6 +119,7 @@ def format_report(r: dict, budget_text: str) -> str:
 
 def run(args) -> int:
     from holocart.bus.budget import format_budget, static_budget
+    from holocart.bus.idmap import format_id_map, id_map
 
     cfg = load_robot(args.config, args.set)
     r = report(cfg)
@@ -101,4 +127,6 @@ def run(args) -> int:
         print(json.dumps(r, indent=2, default=float))
     else:
         print(format_report(r, format_budget(static_budget(cfg))))
+        print()
+        print(format_id_map(id_map(cfg)))
     return 0
