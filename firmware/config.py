@@ -155,6 +155,7 @@ class WheelConfig(ConfigModel):
     roller_angle_deg: float = 0.0
     inverted: bool = False
     node_id: Annotated[int, Field(ge=0, le=127)]   # which ids a protocol has is checked per protocol
+    channel: Annotated[int, Field(ge=1, le=2)] = 1   # the axis of a multi-axis CANopen node (cia402)
     motor: MotorOverride = MotorOverride()
 
     @field_validator("roller_angle_deg")
@@ -230,6 +231,7 @@ class StopModes(ConfigModel):
 STOP_MODE_DEFAULTS: dict[str, dict[str, str]] = {
     "holocart": {"estop": "ramp", "command": "ramp", "watchdog": "ramp", "loop": "ramp"},
     "odrive": {"estop": "coast", "command": "coast", "watchdog": "coast", "loop": "coast"},
+    "cia402": {"estop": "ramp", "command": "ramp", "watchdog": "ramp", "loop": "ramp"},
 }
 
 Period_ms = Annotated[int, Field(ge=0, le=65_535)]     # a cyclic message period in ms, 0 = off
@@ -268,10 +270,68 @@ class OdriveConfig(ConfigModel):
         return self
 
 
+#: the holocart checkout (configs/ lives there)
+REPO_ROOT = Path(__file__).resolve().parent.parent
+#: channels per node -> holocart's minimal EDS
+SHIPPED_EDS = {1: REPO_ROOT / "configs" / "eds" / "holocart402.eds", 2: REPO_ROOT / "configs" / "eds" / "holocart402_dual.eds"}
+#: CiA 402 modes of operation holocart's emulated drive implements (0x6060 values)
+CIA402_MODES = {"profile_velocity": 3, "cyclic_sync_velocity": 9}
+
+
+class Cia402Config(ConfigModel):
+    """CANopen CiA 402 drives (drivers.protocol cia402): the EDS the emulated drive is built from
+    (the user's own drive's, or holocart's minimal one), what the controller's master configures
+    (operation mode, heartbeats, SYNC period) and how device units relate to the wheel."""
+
+    #: the drive's EDS; relative paths are looked up from the working directory, then from the
+    #: holocart checkout (configs/eds/...). None: holocart's minimal EDS for channels_per_node.
+    eds: Annotated[str, Field(min_length=1)] | None = None
+    mode: Literal["profile_velocity", "cyclic_sync_velocity"] = "profile_velocity"
+    #: device velocity units per wheel rad/s (0x60FF, 0x606C); None: encoder increments per second
+    velocity_units_per_rad_s: Annotated[float, Field(gt=0.0, le=1e9)] | None = None
+    #: device position units per wheel rad (0x6064); None: encoder increments
+    position_units_per_rad: Annotated[float, Field(gt=0.0, le=1e9)] | None = None
+    quick_stop_option: Literal[0, 1, 2, 5, 6] = 2        # 0x605A
+    abort_connection_option: Literal[0, 1, 2, 3] = 3     # 0x6007: the reaction to a lost master heartbeat
+    channels_per_node: Literal[1, 2] = 1                 # 2: ZLAC8015D-style dual-axis nodes
+    sync_period_ms: Annotated[float, Field(ge=0.5, le=1000.0)] = 10.0   # the master's SYNC (and RPDO) period
+    heartbeat_ms: Annotated[int, Field(ge=1, le=65_535)] = 100           # the drives' 0x1017
+    master_node_id: Annotated[int, Field(ge=1, le=127)] = 127            # the controller's heartbeat 0x700 + id
+    master_heartbeat_ms: Annotated[int, Field(ge=0, le=65_535)] = 100    # 0 = the master sends none
+    #: written into each drive's 0x1016 (the master's heartbeat it watches); 0 = not monitored
+    heartbeat_consumer_ms: Annotated[int, Field(ge=0, le=65_535)] = 300
+    boot_timeout_s: Annotated[float, Field(ge=0.01, le=60.0)] = 1.0      # boot-up / SDO answer wait, then retry
+
+    @property
+    def mode_code(self) -> int:
+        return CIA402_MODES[self.mode]
+
+    def eds_path(self) -> Path:
+        """The EDS file: `eds` as given (absolute, or from the working directory, else from the
+        holocart checkout), or holocart's minimal one for `channels_per_node`."""
+        if self.eds is None:
+            return SHIPPED_EDS[self.channels_per_node]
+        p = Path(self.eds)
+        if p.is_absolute() or p.exists():
+            return p
+        shipped = REPO_ROOT / p
+        return shipped if shipped.exists() else p
+
+    @model_validator(mode="after")
+    def _heartbeats(self) -> "Cia402Config":
+        if self.heartbeat_consumer_ms and self.heartbeat_consumer_ms <= self.master_heartbeat_ms:
+            raise FieldError(("heartbeat_consumer_ms",), f"must be longer than master_heartbeat_ms "
+                             f"{self.master_heartbeat_ms} (or 0: not monitored), got {self.heartbeat_consumer_ms}")
+        if self.heartbeat_consumer_ms and not self.master_heartbeat_ms:
+            raise FieldError(("heartbeat_consumer_ms",), "must be 0 when the master sends no heartbeat "
+                             "(master_heartbeat_ms 0)")
+        return self
+
+
 class DriversConfig(ConfigModel):
     """Motor drivers (one per wheel): velocity loop, watchdog, fault thresholds, transmit rates."""
 
-    protocol: Literal["holocart", "odrive"] = "holocart"   # the wire the drivers (and the controller) speak
+    protocol: Literal["holocart", "odrive", "cia402"] = "holocart"   # the wire the drivers (and the controller) speak
     loop_rate_hz: Rate = 1000.0
     velocity_kp_nm_s_per_rad: Annotated[float, Field(ge=0.0, le=1000.0)] = 0.5
     velocity_ki_nm_per_rad: Annotated[float, Field(ge=0.0, le=100_000.0)] = 5.0
@@ -287,6 +347,7 @@ class DriversConfig(ConfigModel):
     heartbeat_rate_hz: Rate = 10.0
     auto_enable: bool = False
     odrive: OdriveConfig = OdriveConfig()   # drivers.protocol odrive only
+    cia402: Cia402Config = Cia402Config()   # drivers.protocol cia402 only
 
     @model_validator(mode="before")
     @classmethod
@@ -311,7 +372,10 @@ MAX_HOST_ID_BASE = 0x7FF - 0x302
 #: 38, 46 and 62, which robots numbering their axes from 0 do not reach, clear of the broadcast
 #: block 0x7E0..0x7FF. A robot using one of those node ids sets another base (`holocart check`
 #: and loading the config refuse a collision).
-HOST_ID_BASE_DEFAULT = {"holocart": 0, "odrive": 0x4C0}
+#: cia402: base 0x07C, i.e. EStop 0x07C (free in CANopen's predefined connection set, above SYNC in
+#: priority), TwistCommand / ControllerCommand 0x17C / 0x17D (free: TIME is 0x100, TPDO1s start at
+#: 0x181), ControllerState / OdomPose / OdomTwist 0x37C..0x37E (RPDO2 of node ids 124..126 only).
+HOST_ID_BASE_DEFAULT = {"holocart": 0, "odrive": 0x4C0, "cia402": 0x07C}
 
 class ProtocolConfig(ConfigModel):
     """Wire-protocol choices (the frames themselves live in bus/holocart.dbc)."""
@@ -452,6 +516,16 @@ class RobotConfig(ConfigModel):
     @model_validator(mode="after")
     def _node_ids(self) -> "RobotConfig":
         check_node_ids(self.wheels, self.drivers.protocol)
+        if self.drivers.protocol == "cia402":
+            check_cia402_nodes(self.wheels, self.drivers.cia402)
+            eds = self.drivers.cia402.eds_path()
+            if not eds.is_file():
+                raise FieldError(("drivers", "cia402", "eds"), f"no such EDS file: {eds}")
+        else:
+            for i, w in enumerate(self.wheels):
+                if w.channel != 1:
+                    raise _GeometryError(("wheels", i, "channel"), f"channel {w.channel}: only CANopen (drivers."
+                                         "protocol cia402) nodes have more than one axis")
         return self
 
     @model_validator(mode="after")
@@ -520,9 +594,31 @@ class _GeometryError(FieldError):
 ODRIVE_NODE_IDS = range(0, 0x3F)
 
 
+#: CANopen node ids
+CANOPEN_NODE_IDS = range(1, 128)
+
+
+def check_cia402_nodes(wheels: list[WheelConfig], c: Cia402Config) -> None:
+    """CANopen node ids 1..127, channels within channels_per_node, every channel of a node used
+    at most once, the master's node id not a drive's."""
+    for i, w in enumerate(wheels):
+        if w.channel > c.channels_per_node:
+            raise _GeometryError(("wheels", i, "channel"), f"channel {w.channel}: the drives have "
+                                 f"{c.channels_per_node} channel(s) per node (drivers.cia402.channels_per_node)")
+        if w.node_id == c.master_node_id:
+            raise _GeometryError(("wheels", i, "node_id"), f"node id {w.node_id} is the master's "
+                                 "(drivers.cia402.master_node_id): its heartbeats would clash")
+
+
 def check_node_ids(wheels: list[WheelConfig], protocol: str) -> None:
     """Every wheel's node id must have frames in the drivers' protocol: holocart.dbc's per-node
-    frames (1..8), ODrive's 0..62."""
+    frames (1..8), ODrive's 0..62, CANopen's 1..127."""
+    if protocol == "cia402":
+        for i, w in enumerate(wheels):
+            if w.node_id not in CANOPEN_NODE_IDS:
+                raise _GeometryError(("wheels", i, "node_id"),
+                                     f"node id {w.node_id} is not a CANopen node id (1..127)")
+        return
     if protocol == "odrive":
         for i, w in enumerate(wheels):
             if w.node_id not in ODRIVE_NODE_IDS:
@@ -543,16 +639,18 @@ def check_geometry(wheels: list[WheelConfig]) -> None:
     if n < 3:
         raise _GeometryError(("wheels",), f"a holonomic robot needs at least 3 wheels, got {n}")
     seen_names: dict[str, int] = {}
-    seen_ids: dict[int, int] = {}
+    seen_ids: dict[tuple[int, int], int] = {}
     for i, w in enumerate(wheels):
         if w.name in seen_names:
             raise _GeometryError(("wheels", i, "name"),
                                  f"duplicate wheel name '{w.name}' (also wheels[{seen_names[w.name]}])")
         seen_names[w.name] = i
-        if w.node_id in seen_ids:
+        key = (w.node_id, w.channel)
+        if key in seen_ids:
             raise _GeometryError(("wheels", i, "node_id"),
-                                 f"duplicate CAN node id {w.node_id} (also wheels[{seen_ids[w.node_id]}])")
-        seen_ids[w.node_id] = i
+                                 f"duplicate CAN node id {w.node_id}" + (f" channel {w.channel}" if w.channel != 1 else "")
+                                 + f" (also wheels[{seen_ids[key]}])")
+        seen_ids[key] = i
 
     axes = [(math.cos(w.beta_rad + w.delta_rad), math.sin(w.beta_rad + w.delta_rad)) for w in wheels]
     if all(abs(axes[0][0] * a[1] - axes[0][1] * a[0]) < 1e-9 for a in axes[1:]):
