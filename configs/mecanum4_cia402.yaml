@@ -60,7 +60,7 @@ drivers:
   auto_enable: false
   cia402:
     # eds: omitted -> holocart's minimal EDS (configs/eds/holocart402.eds); give your drive's own
-    mode: profile_velocity      # profile_velocity (3) or cyclic_sync_velocity (9)
+    mode: cyclic_sync_velocity  # cyclic_sync_velocity (9): a target every SYNC; or profile_velocity (3)
     # velocity_units_per_rad_s / position_units_per_rad: omitted -> encoder increments (per s)
     quick_stop_option: 2        # 0x605A: ramp along 0x6085, then SWITCH ON DISABLED
     abort_connection_option: 3  # 0x6007: a lost master heartbeat -> quick stop

@@ -14,6 +14,7 @@ from holocart.firmware.profiles.base import DriverClient, DriverWire, HostWire
 from holocart.firmware.profiles.holocart.client import HolocartDriverClient
 from holocart.firmware.profiles.holocart.driver import HolocartDriverWire
 from holocart.firmware.profiles.holocart.host import HolocartHostWire
+from holocart.firmware.profiles.cia402.client import Cia402DriverClient
 from holocart.firmware.profiles.cia402.driver import Cia402DriverWire
 from holocart.firmware.profiles.odrive.client import OdriveDriverClient
 from holocart.firmware.profiles.odrive.driver import OdriveDriverWire
@@ -25,7 +26,8 @@ __all__ = ["DRIVER_WIRES", "DRIVER_CLIENTS", "driver_wire", "driver_client", "ho
 DRIVER_WIRES: dict[str, type[DriverWire]] = {"holocart": HolocartDriverWire, "odrive": OdriveDriverWire,
                                              "cia402": Cia402DriverWire}
 #: drivers.protocol -> the controller's client for such drivers
-DRIVER_CLIENTS: dict[str, type[DriverClient]] = {"holocart": HolocartDriverClient, "odrive": OdriveDriverClient}
+DRIVER_CLIENTS: dict[str, type[DriverClient]] = {"holocart": HolocartDriverClient, "odrive": OdriveDriverClient,
+                                                 "cia402": Cia402DriverClient}
 
 
 def driver_wire(cfg: RobotConfig) -> type[DriverWire]:

@@ -202,6 +202,8 @@ class Cia402DriverWire:
         refilter = getattr(drv, "refilter", None)
         if refilter is not None:
             refilter()
+        elif getattr(drv.bus, "filters", None):      # whoever wired the node filters its bus
+            drv.bus.set_filters(drv.acceptance_filters())
 
     # --- power-on, resets, NMT -------------------------------------------------------------------------
     def _power_on(self, now: float) -> None:
