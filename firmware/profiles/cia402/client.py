@@ -86,6 +86,11 @@ class PdoPlan:
     n_tpdo: int
 
 
+def quick_stop_decel(cfg: RobotConfig, slot: int) -> int:
+    """0x6085 for the wheel in `slot`: `drivers.stop_ramp_rad_s2` in device units per second."""
+    return max(1, min(0xFFFFFFFF, round(cfg.drivers.stop_ramp_rad_s2 * AxisUnits(cfg, slot).vel_per_rad_s)))
+
+
 def _pack(objs: list[Entry]) -> list[list[Entry]]:
     out: list[list[Entry]] = [[]]
     for e in objs:
@@ -254,6 +259,9 @@ class Cia402DriverClient:
         w(o.MODE, 0, c.mode_code, "<b")
         w(o.QUICK_STOP_OPTION, 0, c.quick_stop_option, "<h")
         w(o.ABORT_OPTION, 0, c.abort_connection_option, "<h")
+        # the quick stop deceleration: the drivers' stop ramp (every wheel of a node shares it)
+        slot0 = min(n.plan.slots.values())
+        w(o.QS_DECEL, 0, quick_stop_decel(self.cfg, slot0), "<I")
         wd_ms = int(round(self.cfg.drivers.watchdog_timeout_s * 1000.0))
         for com, mp, plans, n_pdo, trans in ((o.RPDO_COM, o.RPDO_MAP, n.plan.rpdos, n.plan.n_rpdo, self._rx_trans),
                                              (o.TPDO_COM, o.TPDO_MAP, n.plan.tpdos, n.plan.n_tpdo, 1)):

@@ -55,6 +55,7 @@ from holocart.bus.codec import Protocol
 from holocart.bus.hostframes import host_protocol
 from holocart.firmware.config import RobotConfig
 from holocart.firmware.driver.lifecycle import DriverState
+from holocart.firmware.driver.stop_ramp import STOP_HOLD_MAX_S, STOP_SETTLE_S
 from holocart.firmware.errors import ProtocolError
 from holocart.firmware.profiles.cia402 import objects as o
 from holocart.firmware.profiles.cia402.objects import CW, State
@@ -214,10 +215,15 @@ class Cia402DriverWire:
                                   (o.ABORT_OPTION, c.abort_connection_option, "<h")):
             if index in self.od:
                 self.local.data_store.setdefault(index, {})[0] = struct.pack(fmt, value)
+        if o.QS_DECEL in self.od:      # the quick stop deceleration: the drivers' stop ramp
+            from holocart.firmware.profiles.cia402.client import quick_stop_decel
+            self.local.data_store.setdefault(o.QS_DECEL, {})[0] = struct.pack("<I", quick_stop_decel(self.cfg, self.driver.slot))
         self.state = State.SWITCH_ON_DISABLED      # NOT READY -> SWITCH ON DISABLED (transition 1)
         self.mode = 0
         self._cw = 0
         self._qs_hold = False
+        self._zero_since: float | None = None
+        self._rest_since: float | None = None
         self._dev_fault: tuple[int, int] | None = None   # a fault of the node's own (heartbeat loss)
         self._fault_code = 0
         for ax in self.axes().values():
@@ -399,6 +405,12 @@ class Cia402DriverWire:
             v = struct.unpack("<i", data)[0]
             for ax in self.axes().values():
                 if ax.subs.get(index) == subindex:
+                    d = ax.driver
+                    speed = ax.units.wheel_rad_s(v)
+                    limit = d.max_speed_rad_s + 0.5 / ax.units.vel_per_rad_s   # half a unit of tolerance
+                    if not -limit <= speed <= limit:
+                        d.setpoint(speed, 0.0, limit)    # out of range: the driver's command fault
+                        continue
                     ax.target = v
         elif index == o.PRODUCER_HB:
             ms = int.from_bytes(data, "little")
@@ -509,6 +521,7 @@ class Cia402DriverWire:
             return
         self.state = State.QUICK_STOP_ACTIVE
         self._qs_hold = False
+        self._zero_since = self._rest_since = None
         log.info("%s: QUICK STOP ACTIVE (option %d)", self.driver.name, opt)
 
     def _fault_reset(self) -> None:
@@ -597,7 +610,7 @@ class Cia402DriverWire:
             if self._hb_next <= now:
                 self._hb_next = now + period
         self._check_faults()
-        self._generate(self.driver.period_s)
+        self._generate(self.driver.period_s, now)
         self._watch_consumers(now)
         if self.nmt == o.NMT_OPERATIONAL:
             changed = self._statusword_changed()
@@ -617,7 +630,7 @@ class Cia402DriverWire:
         changed, self._sw_changed = self._sw_changed, False
         return changed
 
-    def _generate(self, dt: float) -> None:
+    def _generate(self, dt: float, now: float) -> None:
         """The velocity the drive commands each axis: the target along the profile ramps (PV), at
         once (CSV), or to zero along the quick stop deceleration."""
         s = self.state
@@ -626,6 +639,7 @@ class Cia402DriverWire:
         qs = s == State.QUICK_STOP_ACTIVE
         opt = self._qs_option() if qs else 0
         at_rest = True
+        zero = True
         for ax in self.axes().values():
             d = ax.driver
             u = ax.units
@@ -646,9 +660,26 @@ class Cia402DriverWire:
             ax.cmd_rad_s = v
             if d.state == DriverState.ENABLED:
                 d.setpoint_clamped(v, 0.0)
+            if v != 0.0:
+                zero = False
             if v != 0.0 or abs(d.speed_rad_s) > 2.0 * d.speed_resolution_rad_s + 0.05:
                 at_rest = False
-        if qs and at_rest and not self._qs_hold:
+        if not qs:
+            return
+        # every wheel holds zero until the robot is at rest (STOP_SETTLE_S in the zero band), as
+        # the drivers' own stop ramp does: a Mecanum diagonal turns only two wheels
+        if not zero:
+            self._zero_since = self._rest_since = None
+        else:
+            if self._zero_since is None:
+                self._zero_since = now
+            if not at_rest:
+                self._rest_since = None
+            elif self._rest_since is None:
+                self._rest_since = now
+        settled = (self._rest_since is not None and now - self._rest_since >= STOP_SETTLE_S - 1e-9) or (
+            self._zero_since is not None and now - self._zero_since >= STOP_HOLD_MAX_S - 1e-9)
+        if settled and not self._qs_hold:
             if opt in (1, 2):
                 self._to(State.SWITCH_ON_DISABLED)
             else:
