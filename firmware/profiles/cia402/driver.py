@@ -135,6 +135,10 @@ class Cia402DriverWire:
             for x in cfg.wheels:
                 others |= set(ids.node_ids_of(x.node_id).values())
             driver.raw_handlers.update({i: self._ignore for i in others})
+            first = chans.get(1)
+            owner = getattr(first, "wire", None)
+            if isinstance(owner, Cia402DriverWire) and owner.owner:
+                owner.reboot()          # one axis of a node restarting is the whole node restarting
             return
         self.eds = c.eds_path()
         self.od = o.load_od(self.eds, w.node_id, c.channels_per_node)
@@ -151,6 +155,10 @@ class Cia402DriverWire:
         self.emcy_count = 0
         self.emcy_log: list[tuple[float, int]] = []
         self.nmt = o.NMT_BOOTUP
+        for ch, other in list(chans.items()):
+            if other is not driver:
+                other.reboot()          # the node restarts with every one of its axes
+                other.set_watchdog_timeout(0.0)
         self._power_on(driver._now)
         driver.periodic.append(Periodic("cia402 node", driver.period_s, self._service))
 
@@ -548,7 +556,7 @@ class Cia402DriverWire:
             self._emcy(code, reg)
             for ax in self.axes().values():
                 if ax.driver.state != DriverState.FAULT:
-                    ax.driver.disable()
+                    ax.driver.quick_stop()    # the node's other axes stop under control too
         if self.state == State.FAULT_REACTION_ACTIVE and not any(d._braking for d in faulted):
             self.state = State.FAULT
         if s == State.OPERATION_ENABLED and self.state == s:
