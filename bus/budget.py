@@ -54,6 +54,7 @@ class Budget:
     worst_pct: float
     warning: str | None
     events: tuple[str, ...]     # event-driven message kinds, not in the budget
+    notes: tuple[str, ...] = ()  # what else the protocol's budget says (CiA 402: per SYNC period)
 
     def row(self, name: str) -> BudgetRow:
         for r in self.rows:
@@ -69,8 +70,13 @@ def _config_value(cfg: Any, path: str) -> float:
     return float(obj)
 
 
-def static_budget(cfg: Any, proto: Any = None) -> Budget:
-    """The static bus budget of a RobotConfig (rates from the config, frames from the DBC)."""
+def static_budget(cfg: Any, proto: Any = None, cia402: bool = True) -> Budget:
+    """The static bus budget of a RobotConfig (rates from the config, frames from the DBC; a robot
+    on CiA 402 drives: bus/canopen_budget.py)."""
+    if cia402 and proto is None and cfg.drivers.protocol == "cia402":
+        from holocart.bus.canopen_budget import cia402_budget
+
+        return cia402_budget(cfg)
     if proto is None:
 
         proto = protocol()
@@ -147,6 +153,7 @@ def format_budget(budget: Budget) -> str:
     out.append(fmt(total))
     if budget.events:
         out.append(f"event frames (not budgeted): {', '.join(budget.events)}")
+    out += list(budget.notes)
     if budget.warning:
         out.append(f"warning: {budget.warning}")
     return "\n".join(out)

@@ -47,8 +47,31 @@ class IdMap:
     collisions: tuple[Collision, ...]
 
 
+def _cia402_claims(cfg: Any) -> list[Claim]:
+    """CANopen's network services and, per configured node, its predefined COB-IDs (bus/canopen_ids.py)."""
+    from holocart.bus import canopen_ids as co
+
+    c = cfg.drivers.cia402
+    out = [Claim("reserved", co.NMT, co.NMT, "CANopen NMT"), Claim("reserved", co.SYNC, co.SYNC, "CANopen SYNC"),
+           Claim("reserved", co.TIME, co.TIME, "CANopen TIME"),
+           Claim("reserved", co.LSS[0], co.LSS[1], "CANopen LSS"),
+           Claim("drivers", co.HEARTBEAT_BASE + c.master_node_id, co.HEARTBEAT_BASE + c.master_node_id,
+                 f"CANopen heartbeat of the master (node {c.master_node_id})", ("drivers", "cia402", "master_node_id"))]
+    seen: set[int] = set()
+    for i, w in enumerate(cfg.wheels):
+        if w.node_id in seen:
+            continue
+        seen.add(w.node_id)
+        for service, cob in co.node_ids_of(w.node_id).items():
+            out.append(Claim("drivers", cob, cob, f"CANopen {service} of node {w.node_id} ({w.name})",
+                             ("wheels", i, "node_id")))
+    return out
+
+
 def _driver_claims(cfg: Any) -> list[Claim]:
     out: list[Claim] = []
+    if cfg.drivers.protocol == "cia402":
+        return _cia402_claims(cfg)
     if cfg.drivers.protocol == "odrive":
         for i, w in enumerate(cfg.wheels):
             lo, hi = cansimple.block(w.node_id)

@@ -1116,4 +1116,5 @@ def _check_budget(cfg: RobotConfig, source: str, text: str) -> None:
         line = line_map(text).get(("bus",), None) if text else None
         where = f"{source}:{line}" if line else source
         raise ConfigError(f"{where}: bus: worst-case load {b.worst_pct:.1f} % > 100 % at "
-                          f"{cfg.bus.bitrate} bit/s: lower loop or feedback rates, or use packed setpoints")
+                          f"{cfg.bus.bitrate} bit/s: " + ("lengthen drivers.cia402.sync_period_ms" if cfg.drivers.protocol == "cia402"
+                                                   else "lower loop or feedback rates, or use packed setpoints"))

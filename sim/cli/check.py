@@ -101,4 +101,9 @@ def run(args) -> int:
         print(json.dumps(r, indent=2, default=float))
     else:
         print(format_report(r, format_budget(static_budget(cfg))))
+        if cfg.drivers.protocol == "cia402":        # CANopen's ids and the host frames among them
+            from holocart.bus.idmap import format_id_map, id_map
+
+            print()
+            print(format_id_map(id_map(cfg)))
     return 0
