@@ -137,12 +137,14 @@ def _default(d: od.ObjectDictionary, index: int, sub: int) -> int | None:
     """The EDS value of an object (what a reset restores), or None if it has none."""
     if index not in d:
         return None
+    from canopen import objectdictionary as odm
+
     obj = d[index]
-    if not hasattr(obj, "default"):
+    if not isinstance(obj, odm.ODVariable):
         if sub not in obj:
             return None
         obj = obj[sub]
-    v = obj.value if getattr(obj, "value", None) is not None else obj.default
+    v = obj.value if obj.value is not None else obj.default
     return int(v) if isinstance(v, int) else None
 
 

@@ -27,8 +27,8 @@ wall clock: lockstep runs stay deterministic; `canopen`'s periodic-send API is r
   it (EMCY 0x0000). Quick stop: the target ramps to zero at 0x6085 (options 2, 6) or 0x6084
   (1, 5), then SWITCH ON DISABLED (1, 2) or stays in QUICK STOP ACTIVE (5, 6); option 0 lets the
   wheel coast at once.
-- Modes 0x6060: profile velocity (3: the target 0x60FF reached along 0x6083 / 0x6084) and cyclic
-  synchronous velocity (9: the target at once). 0x6502 advertises exactly those two; other
+- Modes 0x6060 (from power-on `drivers.cia402.mode`): profile velocity (3: the target 0x60FF
+  reached along 0x6083 / 0x6084) and cyclic synchronous velocity (9: the target at once). 0x6502 advertises exactly those two; other
   modes are refused (SDO abort 0x06090030). Statusword bit 10: target reached (within 0x606D);
   bit 12: in PV speed zero (within 0x606F), in CSV the target followed.
 - 0x6064 / 0x606C / 0x6077 come from the driver's encoder count, speed estimate and current, in
@@ -96,15 +96,16 @@ class NoThreadsNetwork(canopen.Network):
 class _Axis:
     """One channel of the node: its driver, units and the velocity the ramp generator commands."""
 
-    __slots__ = ("driver", "units", "channel", "subs", "target", "cmd_rad_s")
+    __slots__ = ("driver", "units", "channel", "subs", "target", "cmd_rad_s", "inertia")
 
-    def __init__(self, driver: MotorDriver, units: AxisUnits, channel: int, subs: dict[int, int]):
+    def __init__(self, driver: MotorDriver, units: AxisUnits, channel: int, subs: dict[int, int], inertia: float):
         self.driver = driver
         self.units = units
         self.channel = channel
         self.subs = subs               # per-axis object index -> its sub-index for this channel
         self.target = 0                # 0x60FF, device units
         self.cmd_rad_s = 0.0           # what the profile generator commands now (wheel rad/s)
+        self.inertia = inertia         # at the wheel: the ramp's feed-forward torque
 
 
 class Cia402DriverWire:
@@ -179,7 +180,8 @@ class Cia402DriverWire:
             ax = self._axes.get(ch)
             if ax is None or ax.driver is not drv:
                 subs = {i: o.axis_sub(self.od, i, ch) for i in o.AXIS_OBJECTS if i in self.od}
-                ax = _Axis(drv, AxisUnits(self.cfg, drv.slot), ch, subs)
+                ax = _Axis(drv, AxisUnits(self.cfg, drv.slot), ch, subs,
+                           self.cfg.wheel_motor(drv.slot).inertia_at_wheel_kgm2)
             out[ch] = ax
         self._axes = out
         return out
@@ -216,7 +218,8 @@ class Cia402DriverWire:
 
     # --- power-on, resets, NMT -------------------------------------------------------------------------
     def _power_on(self, now: float) -> None:
-        """Reset node: the EDS values, the config's options, one boot-up, PRE-OPERATIONAL."""
+        """Reset node: the EDS values, the config's mode, options and quick stop deceleration (the
+        drivers' stop ramp), one boot-up, PRE-OPERATIONAL."""
         self.local.data_store.clear()
         c = self.ccfg
         for index, value, fmt in ((o.QUICK_STOP_OPTION, c.quick_stop_option, "<h"),
@@ -227,7 +230,9 @@ class Cia402DriverWire:
             from holocart.firmware.profiles.cia402.client import quick_stop_decel
             self.local.data_store.setdefault(o.QS_DECEL, {})[0] = struct.pack("<I", quick_stop_decel(self.cfg, self.driver.slot))
         self.state = State.SWITCH_ON_DISABLED      # NOT READY -> SWITCH ON DISABLED (transition 1)
-        self.mode = 0
+        # the configured mode of operation from power-on (a master writes 0x6060 anyway)
+        self.mode = c.mode_code
+        self.local.data_store.setdefault(o.MODE, {})[0] = struct.pack("<b", self.mode)
         self._cw = 0
         self._qs_hold = False
         self._zero_since: float | None = None
@@ -583,8 +588,8 @@ class Cia402DriverWire:
         word = o.statusword_of(s)
         axes = self._axes.values()
         if s == State.OPERATION_ENABLED:
-            win = read_u(self.local, o.VELOCITY_WINDOW, 0, 20) if o.VELOCITY_WINDOW in self.od else 20
-            thr = read_u(self.local, o.VELOCITY_THRESHOLD, 0, 10) if o.VELOCITY_THRESHOLD in self.od else 10
+            win = read_u(self.local, o.VELOCITY_WINDOW, 0, 500) if o.VELOCITY_WINDOW in self.od else 500
+            thr = read_u(self.local, o.VELOCITY_THRESHOLD, 0, 500) if o.VELOCITY_THRESHOLD in self.od else 500
             vels = [(ax.units.velocity(ax.driver.speed_rad_s), ax.target) for ax in axes]
             if self.mode in (o.PV, o.CSV) and all(abs(v - t) <= win for v, t in vels):
                 word |= o.TARGET_REACHED
@@ -664,10 +669,15 @@ class Cia402DriverWire:
                 target, rate = 0.0, math.inf       # no mode: hold zero
             step = rate * dt
             v = ax.cmd_rad_s
-            v = target if abs(target - v) <= step else v + math.copysign(step, target - v)
+            ff = 0.0
+            if abs(target - v) <= step:
+                v = target
+            else:
+                v += math.copysign(step, target - v)
+                ff = math.copysign(ax.inertia * rate, target - v)   # the ramp's own acceleration
             ax.cmd_rad_s = v
             if d.state == DriverState.ENABLED:
-                d.setpoint_clamped(v, 0.0)
+                d.setpoint_clamped(v, ff)
             if v != 0.0:
                 zero = False
             if v != 0.0 or abs(d.speed_rad_s) > 2.0 * d.speed_resolution_rad_s + 0.05:

@@ -1,0 +1,258 @@
+"""The emulated CiA 402 drive (firmware/profiles/cia402/driver.py) frame by frame, on a recording bus
+and a stepped clock: NMT and boot-up, heartbeats, SDO, the PDO engine (SYNC, remapping on start),
+the power state machine, quick stop, faults and EMCY, the heartbeat consumer. Every frame it sends
+is checked as a CANopen master would read it."""
+
+from __future__ import annotations
+
+import struct
+import threading
+
+import can
+import pytest
+from fakes import FirstOrderMotor, RecordingBus
+
+from holocart.firmware.config import load_robot
+from holocart.firmware.driver.node import MotorDriver
+from holocart.firmware.errors import ProtocolError
+from holocart.firmware.profiles.cia402 import objects as o
+from holocart.firmware.profiles.cia402.driver import NoThreadsNetwork
+from holocart.firmware.profiles.cia402.objects import State
+
+CFG = "configs/mecanum4_cia402.yaml"
+NODE = 1
+HB, SDO_RX, SDO_TX, TPDO1, TPDO2, RPDO1, EMCY = 0x701, 0x601, 0x581, 0x181, 0x281, 0x201, 0x081
+
+
+def msg(can_id: int, data: bytes = b"") -> can.Message:
+    return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+
+
+class Rig:
+    """One emulated drive (wheel 0, node 1) stepped at 1 kHz; `step(*frames)` delivers frames,
+    polls and ticks; `sent(id)` lists what the drive sent with that id."""
+
+    def __init__(self, *sets: str):
+        self.cfg = load_robot(CFG, list(sets))
+        self.bus = RecordingBus()
+        self.motor = FirstOrderMotor.from_motor(self.cfg.wheel_motor(0))
+        self.drv = MotorDriver(self.cfg, 0, self.bus, self.motor)
+        self.wire = self.drv.wire
+        self.t = 0.0
+        self.log: list[can.Message] = []
+
+    def step(self, *frames: can.Message, n: int = 1) -> None:
+        for k in range(n):
+            self.bus.inject(*(frames if k == 0 else ()))
+            self.motor.step(0.001)
+            self.drv.poll(self.t)
+            self.drv.tick(self.t)
+            self.log += self.bus.take()
+            self.t = round(self.t + 0.001, 9)
+
+    def sent(self, can_id: int) -> list[can.Message]:
+        return [m for m in self.log if m.arbitration_id == can_id]
+
+    def sdo_write(self, index: int, sub: int, data: bytes) -> bytes:
+        cmd = 0x23 | ((4 - len(data)) << 2)
+        self.step(msg(SDO_RX, struct.pack("<BHB", cmd, index, sub) + data.ljust(4, b"\0")))
+        return bytes(self.sent(SDO_TX)[-1].data)
+
+    def sdo_read(self, index: int, sub: int = 0) -> int:
+        self.step(msg(SDO_RX, struct.pack("<BHB4x", 0x40, index, sub)))
+        r = bytes(self.sent(SDO_TX)[-1].data)
+        assert r[0] & 0xE0 == 0x40, f"SDO upload 0x{index:04X}:{sub} answered {r.hex()}"
+        return struct.unpack_from("<I", r, 4)[0]
+
+    def start(self) -> None:
+        self.step(msg(0, bytes((0x01, NODE))))
+
+    def rpdo(self, cw: int, velocity: int = 0) -> None:
+        self.step(msg(RPDO1, struct.pack("<Hi", cw, velocity)))
+
+    def sync(self, n: int = 1) -> None:
+        for _ in range(n):
+            self.step(msg(0x080))
+
+    def statusword(self) -> int:
+        return struct.unpack_from("<H", self.sent(TPDO1)[-1].data)[0]
+
+
+def test_exactly_one_boot_up_then_pre_operational_heartbeats_at_the_producer_time():
+    r = Rig()
+    r.step(n=350)
+    hb = r.sent(HB)
+    assert [bytes(m.data) for m in hb] == [b"\x00", b"\x7f", b"\x7f", b"\x7f"]
+    assert [round(m.timestamp, 3) for m in hb] == [0.0, 0.1, 0.2, 0.3]
+    assert r.wire.nmt == o.NMT_PREOP
+
+
+def test_nmt_reset_node_and_reset_communication_each_give_one_boot_up_and_the_eds_values_back():
+    r = Rig()
+    r.step(n=5)
+    assert r.sdo_write(o.PRODUCER_HB, 0, struct.pack("<H", 50))[0] == 0x60
+    r.start()
+    r.step(n=120)
+    assert bytes(r.sent(HB)[-1].data) == b"\x05"
+    for cs in (0x82, 0x81):
+        r.log.clear()
+        r.step(msg(0, bytes((cs, 0))), n=250)         # node 0: every node
+        assert [bytes(m.data) for m in r.sent(HB)] == [b"\x00", b"\x7f", b"\x7f"]   # 100 ms again: the EDS value
+        assert r.wire.nmt == o.NMT_PREOP and r.sent(TPDO1) == []
+
+
+def test_malformed_nmt_is_counted_not_raised_and_other_nodes_commands_are_ignored():
+    r = Rig()
+    r.step(msg(0, b"\x01"), msg(0, bytes((0x01, 7))), n=3)
+    assert r.drv.rejected["bad_dlc"] == 1 and r.drv.rejected["handler_error"] == 0
+    assert r.wire.nmt == o.NMT_PREOP
+
+
+def test_no_thread_is_started_and_canopens_periodic_send_is_refused():
+    before = threading.active_count()
+    r = Rig()
+    r.step(n=5)
+    r.sdo_write(o.PRODUCER_HB, 0, struct.pack("<H", 20))      # canopen would start a heartbeat thread here
+    r.start()
+    r.sync(3)
+    r.step(n=100)
+    assert threading.active_count() == before
+    assert isinstance(r.wire.net, NoThreadsNetwork)
+    with pytest.raises(RuntimeError, match="periodic"):
+        r.wire.net.send_periodic(0x701, b"\x05", 0.1)
+    assert len(r.sent(HB)) >= 5    # the heartbeats came from the tick instead
+
+
+def test_identity_supported_modes_and_an_unsupported_mode_over_sdo():
+    r = Rig()
+    r.step(n=2)
+    assert r.sdo_read(o.DEVICE_TYPE) == 0x00020192
+    assert r.sdo_read(o.IDENTITY, 1) == 0x484C4354
+    assert r.sdo_read(o.SUPPORTED) == (1 << 2) | (1 << 8)          # PV (3) and CSV (9), nothing else
+    answer = r.sdo_write(o.MODE, 0, b"\x01")                          # profile position: not emulated
+    assert answer[0] == 0x80 and struct.unpack_from("<I", answer, 4)[0] == 0x06090030
+    assert r.sdo_write(o.MODE, 0, b"\x09")[0] == 0x60
+    assert r.sdo_read(o.MODE_DISPLAY) & 0xFF == 9
+
+
+def test_tpdos_follow_sync_and_a_masters_remapping_in_pre_operational():
+    r = Rig()
+    r.step(n=2)
+    r.sync(2)
+    assert r.sent(TPDO1) == []                   # pre-operational: no PDOs
+    # remap TPDO2 to statusword + position, every 2nd SYNC (as Lely does from a bus.yml)
+    for index, sub, data in ((0x1801, 1, struct.pack("<I", 0x80000000 | TPDO2)), (0x1A01, 0, b"\0"),
+                             (0x1A01, 1, struct.pack("<I", 0x60410010)), (0x1A01, 2, struct.pack("<I", 0x60640020)),
+                             (0x1A01, 0, b"\x02"), (0x1801, 2, b"\x02"), (0x1801, 1, struct.pack("<I", TPDO2))):
+        assert r.sdo_write(index, sub, data)[0] == 0x60
+    r.start()
+    r.sync(6)
+    assert len(r.sent(TPDO1)) == 6 and len(r.sent(TPDO2)) == 3
+    assert all(len(m.data) == 6 for m in r.sent(TPDO2))
+    sw, pos = struct.unpack("<Hi", r.sent(TPDO2)[-1].data)
+    assert o.state_of(sw) == State.SWITCH_ON_DISABLED and pos == 0
+
+
+def test_the_power_state_machine_to_operation_enabled_and_a_velocity_in_device_units():
+    r = Rig("drivers.cia402.mode=profile_velocity")
+    r.step(n=2)
+    r.start()
+    states = []
+    for cw in (0x06, 0x07, 0x0F):
+        r.rpdo(cw)
+        r.sync()
+        states.append(o.state_of(r.statusword()))
+    assert states == [State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED]
+    assert r.drv.enabled
+    target = round(5.0 * r.wire.units.vel_per_rad_s)                  # 5 rad/s at the wheel
+    assert r.sdo_write(o.MODE, 0, b"\x03")[0] == 0x60
+    r.rpdo(0x0F, target)
+    for _ in range(150):
+        r.step(n=9)
+        r.sync()
+    sw = r.statusword()
+    vel = struct.unpack_from("<i", r.sent(TPDO1)[-1].data, 3)[0]
+    assert abs(vel - target) <= 500 and sw & o.TARGET_REACHED         # 0x606D: window 500
+    assert abs(r.drv.speed_rad_s - 5.0) < 0.05
+
+
+def test_quick_stop_option_2_ramps_then_switch_on_disabled_and_option_6_holds_quick_stop_active():
+    for option, final in ((2, State.SWITCH_ON_DISABLED), (6, State.QUICK_STOP_ACTIVE)):
+        r = Rig(f"drivers.cia402.quick_stop_option={option}")
+        r.step(n=2)
+        r.start()
+        for cw in (0x06, 0x07, 0x0F):
+            r.rpdo(cw)
+        r.rpdo(0x0F, round(10.0 * r.wire.units.vel_per_rad_s))
+        r.step(n=200)
+        assert r.drv.speed_rad_s > 9.0
+        r.rpdo(0x02, round(10.0 * r.wire.units.vel_per_rad_s))
+        r.sync()
+        assert o.state_of(r.statusword()) == State.QUICK_STOP_ACTIVE
+        # 0x6085 is the drivers' stop ramp: 200 rad/s² stops 10 rad/s in 50 ms (plus the loop's lag)
+        r.step(n=80)
+        assert abs(r.drv.speed_rad_s) < 0.3
+        r.step(n=200)
+        r.sync()
+        assert o.state_of(r.statusword()) == final
+        assert r.drv.enabled == (option == 6)
+
+
+def test_a_fault_goes_through_fault_reaction_to_fault_with_an_emcy_and_a_reset_edge_clears_it():
+    r = Rig()
+    r.step(n=2)
+    r.start()
+    for cw in (0x06, 0x07, 0x0F):
+        r.rpdo(cw)
+    r.drv.estop()                             # a latched driver fault (stop mode: ramp)
+    r.step(n=2)
+    assert r.wire.state in (State.FAULT_REACTION_ACTIVE, State.FAULT)
+    code, register = struct.unpack_from("<HB", r.sent(EMCY)[-1].data)
+    assert code == 0x9000 and register & 0x01
+    r.step(n=400)
+    r.sync()
+    assert o.state_of(r.statusword()) == State.FAULT
+    assert r.sdo_read(o.ERROR_CODE) & 0xFFFF == 0x9000
+    r.rpdo(0x80)                              # the rising edge of bit 7 (after 0x0F)
+    assert r.wire.state == State.SWITCH_ON_DISABLED and not r.drv.faulted
+    assert struct.unpack_from("<H", r.sent(EMCY)[-1].data)[0] == 0x0000
+    r.rpdo(0x80)                              # held high: no second reset, nothing changes
+    assert len([m for m in r.sent(EMCY) if m.data[:2] == b"\0\0"]) == 1
+
+
+def test_master_heartbeat_loss_gives_emcy_8130_and_the_abort_connection_reaction():
+    r = Rig("drivers.cia402.abort_connection_option=3")
+    r.step(n=2)
+    r.sdo_write(o.CONSUMER_HB, 1, struct.pack("<I", (127 << 16) | 50))
+    r.start()
+    for cw in (0x06, 0x07, 0x0F):
+        r.rpdo(cw)
+    for _ in range(5):                        # the master's heartbeat every 20 ms: fine
+        r.step(msg(0x77F, b"\x05"), n=20)
+    assert r.sent(EMCY) == [] and r.wire.state == State.OPERATION_ENABLED
+    r.step(n=60)                              # silent for 80 ms > 50 ms
+    assert struct.unpack_from("<H", r.sent(EMCY)[-1].data)[0] == 0x8130
+    assert r.wire.state in (State.QUICK_STOP_ACTIVE, State.SWITCH_ON_DISABLED)
+
+
+def test_a_short_rpdo_is_dropped_with_emcy_8210_and_feeds_nothing():
+    r = Rig()
+    r.step(n=2)
+    r.start()
+    r.step(msg(RPDO1, b"\x06\x00"))
+    assert r.wire.state == State.SWITCH_ON_DISABLED
+    assert struct.unpack_from("<H", r.sent(EMCY)[-1].data)[0] == 0x8210
+
+
+def test_an_eds_without_the_velocity_objects_is_refused_in_one_line(tmp_path):
+    text = open("configs/eds/holocart402.eds").read()
+    bad = tmp_path / "bad.eds"
+    bad.write_text(text.replace("[60FF]", "[2FFF]"))
+    with pytest.raises(ProtocolError) as e:
+        o.load_od(bad, 1)
+    assert "0x60FF target velocity" in str(e.value) and "\n" not in str(e.value)
+    junk = tmp_path / "junk.eds"
+    junk.write_text("[1000]\nObjectType=banana\n")
+    with pytest.raises(ProtocolError) as e:
+        o.load_od(junk, 1)
+    assert str(e.value).startswith(f"{junk}: not a readable EDS") and "\n" not in str(e.value)
