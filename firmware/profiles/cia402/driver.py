@@ -126,6 +126,7 @@ class Cia402DriverWire:
         self.setpoint_frames: tuple[str, ...] = ()
         key = (id(cfg), w.node_id)
         chans = _CHANNELS.setdefault(key, weakref.WeakValueDictionary())
+        replaces = chans.get(w.channel) is not None      # a rebuilt driver: the node restarts
         chans[w.channel] = driver
         self._chans = chans
         self.units = AxisUnits(cfg, slot)
@@ -138,7 +139,7 @@ class Cia402DriverWire:
             driver.raw_handlers.update({i: self._ignore for i in others})
             first = chans.get(1)
             owner = getattr(first, "wire", None)
-            if isinstance(owner, Cia402DriverWire) and owner.owner:
+            if replaces and isinstance(owner, Cia402DriverWire) and owner.owner:
                 owner.reboot()          # one axis of a node restarting is the whole node restarting
             return
         self.eds = c.eds_path()
@@ -157,7 +158,7 @@ class Cia402DriverWire:
         self.emcy_log: list[tuple[float, int]] = []
         self.nmt = o.NMT_BOOTUP
         for ch, other in list(chans.items()):
-            if other is not driver:
+            if replaces and other is not driver:
                 other.reboot()          # the node restarts with every one of its axes
                 other.set_watchdog_timeout(0.0)
         self._power_on(driver._now)
