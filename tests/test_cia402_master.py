@@ -128,5 +128,5 @@ def test_a_lockstep_run_boots_enables_estops_and_recovers_the_drives_as_a_canope
         oe = next(t for t, i, d in mine if i == 0x180 + n and struct.unpack_from("<H", d)[0] & 0x6F == 0x27)
         assert oe - t_start < 0.1
     syncs = [t for t, i, _d in frames if i == 0x080]
-    gaps = {round(b - a, 4) for a, b in zip(syncs, syncs[1:])}
-    assert gaps == {0.01}
+    gaps = [b - a for a, b in zip(syncs, syncs[1:])]     # wire times: arbitration delays each a little
+    assert all(abs(g - 0.01) < 0.0005 for g in gaps) and abs((syncs[-1] - syncs[0]) / len(gaps) - 0.01) < 1e-5
