@@ -291,9 +291,9 @@ class Cia402Config(ConfigModel):
     velocity_units_per_rad_s: Annotated[float, Field(gt=0.0, le=1e9)] | None = None
     #: device position units per wheel rad (0x6064); None: encoder increments
     position_units_per_rad: Annotated[float, Field(gt=0.0, le=1e9)] | None = None
-    quick_stop_option: Literal[0, 1, 2, 5, 6] = 2        # 0x605A
-    abort_connection_option: Literal[0, 1, 2, 3] = 3     # 0x6007: the reaction to a lost master heartbeat
-    channels_per_node: Literal[1, 2] = 1                 # 2: ZLAC8015D-style dual-axis nodes
+    quick_stop_option: Annotated[int, Field(ge=0, le=6)] = 2        # 0x605A: 0, 1, 2, 5 or 6
+    abort_connection_option: Annotated[int, Field(ge=0, le=3)] = 3  # 0x6007: the reaction to a lost master heartbeat
+    channels_per_node: Annotated[int, Field(ge=1, le=2)] = 1        # 2: ZLAC8015D-style dual-axis nodes
     sync_period_ms: Annotated[float, Field(ge=0.5, le=1000.0)] = 10.0   # the master's SYNC (and RPDO) period
     heartbeat_ms: Annotated[int, Field(ge=1, le=65_535)] = 100           # the drives' 0x1017
     master_node_id: Annotated[int, Field(ge=1, le=127)] = 127            # the controller's heartbeat 0x700 + id
@@ -316,6 +316,14 @@ class Cia402Config(ConfigModel):
             return p
         shipped = REPO_ROOT / p
         return shipped if shipped.exists() else p
+
+    @field_validator("quick_stop_option")
+    @classmethod
+    def _qs_option(cls, v: int) -> int:
+        if v not in (0, 1, 2, 5, 6):
+            raise ValueError(f"must be 0 (coast), 1 / 2 (ramp, then switch on disabled) or 5 / 6 (ramp, then "
+                             f"stay in quick stop active), got {v}")
+        return v
 
     @model_validator(mode="after")
     def _heartbeats(self) -> "Cia402Config":
