@@ -256,3 +256,38 @@ def test_an_eds_without_the_velocity_objects_is_refused_in_one_line(tmp_path):
     with pytest.raises(ProtocolError) as e:
         o.load_od(junk, 1)
     assert str(e.value).startswith(f"{junk}: not a readable EDS") and "\n" not in str(e.value)
+
+
+def test_event_driven_tpdos_follow_their_event_timer_and_a_statusword_change_within_the_inhibit_time():
+    r = Rig()
+    r.step(n=2)
+    for index, sub, data in ((0x1800, 2, b"\xff"), (0x1800, 5, struct.pack("<H", 20)),      # every 20 ms
+                             (0x1800, 3, struct.pack("<H", 50))):                           # >= 5 ms apart
+        assert r.sdo_write(index, sub, data)[0] == 0x60
+    r.start()
+    r.step(n=100)
+    times = [round(m.timestamp, 3) for m in r.sent(TPDO1)]
+    assert len(times) == 6 and all(abs(b - a - 0.020) < 1e-6 for a, b in zip(times[1:], times[2:]))
+    r.log.clear()
+    r.step(n=6)                                # past the inhibit time of the last timed one (t = 0.1 s)
+    t_change = r.t
+    r.rpdo(0x06)                               # the statusword changes: sent at once, no SYNC needed
+    first = r.sent(TPDO1)[-1]
+    assert o.state_of(struct.unpack_from("<H", first.data)[0]) == State.READY_TO_SWITCH_ON
+    assert round(first.timestamp, 6) == round(t_change, 6)
+    r.rpdo(0x07)                               # changes again 1 ms later: held back by the inhibit time
+    r.step(n=10)
+    second = [m.timestamp for m in r.sent(TPDO1) if struct.unpack_from("<H", m.data)[0] & 0x6F == 0x23][0]
+    assert round(second - first.timestamp, 6) == 0.005
+
+
+def test_a_synchronous_rpdo_takes_effect_at_the_next_sync():
+    r = Rig()
+    r.step(n=2)
+    assert r.sdo_write(0x1400, 2, b"\x01")[0] == 0x60
+    r.start()
+    r.rpdo(0x06)
+    r.step(n=5)
+    assert r.wire.state == State.SWITCH_ON_DISABLED       # received, not yet applied
+    r.sync()
+    assert r.wire.state == State.READY_TO_SWITCH_ON

@@ -125,6 +125,8 @@ class Cia402DriverWire:
         self.channel = w.channel
         self.setpoint_frames: tuple[str, ...] = ()
         key = (id(cfg), w.node_id)
+        for k in [k for k, v in _CHANNELS.items() if not v and k != key]:
+            del _CHANNELS[k]                                 # robots that are gone
         chans = _CHANNELS.setdefault(key, weakref.WeakValueDictionary())
         replaces = chans.get(w.channel) is not None      # a rebuilt driver: the node restarts
         chans[w.channel] = driver
@@ -266,6 +268,7 @@ class Cia402DriverWire:
         self._sync_count = {p.number: 0 for p in self.tpdo_maps}
         self._tpdo_next = {p.number: 0.0 for p in self.tpdo_maps}
         self._tpdo_last = {p.number: -math.inf for p in self.tpdo_maps}
+        self._tpdo_event = {p.number: False for p in self.tpdo_maps}
         self._last_sw = -1
         self._sw_changed = False
 
@@ -632,8 +635,10 @@ class Cia402DriverWire:
                 if not p.valid or p.trans_type < 254:
                     continue
                 n = p.number
+                if changed:
+                    self._tpdo_event[n] = True       # sent once the inhibit time allows
                 due = p.event_timer_s > 0 and now + 1e-12 >= self._tpdo_next[n]
-                if (due or changed) and now + 1e-12 >= self._tpdo_last[n] + p.inhibit_s:
+                if (due or self._tpdo_event[n]) and now + 1e-12 >= self._tpdo_last[n] + p.inhibit_s:
                     self._send_tpdo(p)
 
     def _statusword_changed(self) -> bool:
@@ -739,6 +744,7 @@ class Cia402DriverWire:
     def _send_tpdo(self, p: Pdo) -> None:
         now = self.driver._now
         self._tpdo_last[p.number] = now
+        self._tpdo_event[p.number] = False
         if p.event_timer_s > 0:
             self._tpdo_next[p.number] = now + p.event_timer_s
         self._send_frame(p.cob_id, p.pack(self.local))
