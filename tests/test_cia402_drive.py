@@ -291,3 +291,24 @@ def test_a_synchronous_rpdo_takes_effect_at_the_next_sync():
     assert r.wire.state == State.SWITCH_ON_DISABLED       # received, not yet applied
     r.sync()
     assert r.wire.state == State.READY_TO_SWITCH_ON
+
+
+def test_profile_velocity_follows_the_profile_acceleration_and_deceleration():
+    r = Rig("drivers.cia402.mode=profile_velocity")
+    r.step(n=2)
+    u = r.wire.units
+    accel, decel = round(20.0 * u.vel_per_rad_s), round(50.0 * u.vel_per_rad_s)      # 20 and 50 rad/s²
+    assert r.sdo_write(o.ACCEL, 0, struct.pack("<I", accel))[0] == 0x60
+    assert r.sdo_write(o.DECEL, 0, struct.pack("<I", decel))[0] == 0x60
+    r.start()
+    for cw in (0x06, 0x07, 0x0F):
+        r.rpdo(cw)
+    r.rpdo(0x0F, u.velocity(10.0))
+    ax = r.wire.axes()[1]
+    r.step(n=249)                                  # 0.25 s at 20 rad/s² from the tick the target came
+    assert abs(ax.cmd_rad_s - 5.0) < 0.03
+    r.step(n=300)
+    assert ax.cmd_rad_s == pytest.approx(10.0, abs=1e-3)        # (the target in whole device units)
+    r.rpdo(0x0F, 0)
+    r.step(n=99)                                   # 0.1 s at 50 rad/s²
+    assert abs(ax.cmd_rad_s - 5.0) < 0.06

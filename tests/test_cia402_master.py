@@ -130,3 +130,14 @@ def test_a_lockstep_run_boots_enables_estops_and_recovers_the_drives_as_a_canope
     syncs = [t for t, i, _d in frames if i == 0x080]
     gaps = [b - a for a, b in zip(syncs, syncs[1:])]     # wire times: arbitration delays each a little
     assert all(abs(g - 0.01) < 0.0005 for g in gaps) and abs((syncs[-1] - syncs[0]) / len(gaps) - 0.01) < 1e-5
+
+
+def test_a_device_whose_identity_is_not_the_edss_is_refused(tmp_path):
+    other = tmp_path / "other.eds"
+    other.write_text(open("configs/eds/holocart402.eds").read().replace(
+        "ParameterName=Product code\nObjectType=0x7\nDataType=0x0007\nAccessType=ro\nDefaultValue=0x00000402",
+        "ParameterName=Product code\nObjectType=0x7\nDataType=0x0007\nAccessType=ro\nDefaultValue=0x00000999"))
+    dev = PlainDevice("cia402-identity", str(other))
+    ctl = run_master("cia402-identity", dev, 80)
+    assert ctl.client.counters()["phase"][1] == "failed"
+    assert dev.node.nmt.state != "OPERATIONAL" and 0x6060 not in dev.node.data_store
