@@ -75,6 +75,8 @@ ABORT_VALUE_RANGE = 0x06090030
 
 #: (id(cfg), node id) -> {channel: the driver of that channel} (a dual-axis node's wheels)
 _CHANNELS: dict[tuple[int, int], weakref.WeakValueDictionary[int, Any]] = {}
+#: (id(cfg), node id) -> how often a channel's driver was (re)built: the owner's axes are current
+_GENERATION: dict[tuple[int, int], int] = {}
 
 
 class NoThreadsNetwork(canopen.Network):
@@ -127,6 +129,9 @@ class Cia402DriverWire:
         key = (id(cfg), w.node_id)
         for k in [k for k, v in _CHANNELS.items() if not v and k != key]:
             del _CHANNELS[k]                                 # robots that are gone
+            _GENERATION.pop(k, None)
+        _GENERATION[key] = _GENERATION.get(key, 0) + 1
+        self._key = key
         chans = _CHANNELS.setdefault(key, weakref.WeakValueDictionary())
         replaces = chans.get(w.channel) is not None      # a rebuilt driver: the node restarts
         chans[w.channel] = driver
@@ -155,6 +160,8 @@ class Cia402DriverWire:
         self.local.add_read_callback(self._on_read)
         self.local.add_write_callback(self._on_write)
         self._axes: dict[int, _Axis] = {}
+        self._axes_gen = -1
+        self._values: dict[int, int] = {}        # unsigned values of settings read from the dictionary
         self._others = self._other_ids(cfg)
         self.emcy_count = 0
         self.emcy_log: list[tuple[float, int]] = []
@@ -176,8 +183,12 @@ class Cia402DriverWire:
         return out
 
     def axes(self) -> dict[int, _Axis]:
-        """The node's channels that have a wheel (looked up each time: a wheel's driver may be
+        """The node's channels that have a wheel (looked up again whenever a wheel's driver was
         rebuilt)."""
+        gen = _GENERATION.get(self._key, 0)
+        if gen == self._axes_gen:
+            return self._axes
+        self._axes_gen = gen
         out = {}
         for ch, drv in list(self._chans.items()):
             ax = self._axes.get(ch)
@@ -224,6 +235,7 @@ class Cia402DriverWire:
         """Reset node: the EDS values, the config's mode, options and quick stop deceleration (the
         drivers' stop ramp), one boot-up, PRE-OPERATIONAL."""
         self.local.data_store.clear()
+        self._values.clear()
         c = self.ccfg
         for index, value, fmt in ((o.QUICK_STOP_OPTION, c.quick_stop_option, "<h"),
                                   (o.ABORT_OPTION, c.abort_connection_option, "<h")):
@@ -251,6 +263,7 @@ class Cia402DriverWire:
         store = self.local.data_store
         for index in [i for i in store if 0x1000 <= i < 0x2000]:
             del store[index]
+        self._values.clear()
         self.nmt = o.NMT_BOOTUP
         self._bootup_due = True
         self._hb_next = math.inf
@@ -269,6 +282,7 @@ class Cia402DriverWire:
         self._tpdo_next = {p.number: 0.0 for p in self.tpdo_maps}
         self._tpdo_last = {p.number: -math.inf for p in self.tpdo_maps}
         self._tpdo_event = {p.number: False for p in self.tpdo_maps}
+        self._event_tpdos = any(p.valid and p.trans_type >= 254 for p in self.tpdo_maps)
         self._last_sw = -1
         self._sw_changed = False
 
@@ -406,7 +420,15 @@ class Cia402DriverWire:
         self._hb_seen[node] = self.driver._now
 
     # --- object dictionary callbacks (SDO, RPDO) -------------------------------------------------------
+    def _setting(self, index: int, default: int) -> int:
+        """An unsigned setting (sub-index 0) of the dictionary, cached until it is written."""
+        v = self._values.get(index)
+        if v is None:
+            v = self._values[index] = read_u(self.local, index, 0, default) if index in self.od else default
+        return v
+
     def _on_write(self, index: int, subindex: int, od: Any, data: bytes) -> None:
+        self._values.pop(index, None)
         if index == o.CONTROLWORD:
             self._controlword(int.from_bytes(data, "little"))
         elif index == o.MODE:
@@ -507,10 +529,8 @@ class Cia402DriverWire:
                 self._to(State.OPERATION_ENABLED)
 
     def _qs_option(self) -> int:
-        try:
-            return struct.unpack("<h", self.local.get_data(o.QUICK_STOP_OPTION, 0))[0]
-        except (SdoAbortedError, KeyError):
-            return 2
+        v = self._setting(o.QUICK_STOP_OPTION, 2)
+        return v - 0x10000 if v & 0x8000 else v
 
     def _to(self, state: State) -> None:
         old = self.state
@@ -592,8 +612,8 @@ class Cia402DriverWire:
         word = o.statusword_of(s)
         axes = self._axes.values()
         if s == State.OPERATION_ENABLED:
-            win = read_u(self.local, o.VELOCITY_WINDOW, 0, 500) if o.VELOCITY_WINDOW in self.od else 500
-            thr = read_u(self.local, o.VELOCITY_THRESHOLD, 0, 500) if o.VELOCITY_THRESHOLD in self.od else 500
+            win = self._setting(o.VELOCITY_WINDOW, 500)
+            thr = self._setting(o.VELOCITY_THRESHOLD, 500)
             vels = [(ax.units.velocity(ax.driver.speed_rad_s), ax.target) for ax in axes]
             if self.mode in (o.PV, o.CSV) and all(abs(v - t) <= win for v, t in vels):
                 word |= o.TARGET_REACHED
@@ -629,7 +649,7 @@ class Cia402DriverWire:
         self._check_faults()
         self._generate(self.driver.period_s, now)
         self._watch_consumers(now)
-        if self.nmt == o.NMT_OPERATIONAL:
+        if self.nmt == o.NMT_OPERATIONAL and self._event_tpdos:
             changed = self._statusword_changed()
             for p in self.tpdo_maps:
                 if not p.valid or p.trans_type < 254:
@@ -713,7 +733,7 @@ class Cia402DriverWire:
         """An acceleration object (velocity units / s) as wheel rad/s²; 0 or absent: at once."""
         if index not in self.od:
             return math.inf
-        r = read_u(self.local, index, 0)
+        r = self._setting(index, 0)
         return r / u.vel_per_rad_s if r > 0 else math.inf
 
     def _watch_consumers(self, now: float) -> None:
