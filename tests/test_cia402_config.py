@@ -79,3 +79,11 @@ def test_holocart_check_prints_the_canopen_id_map_and_the_sync_budget(capsys):
     out = capsys.readouterr().out
     assert "per SYNC period (10 ms)" in out and "0x77F         drivers  CANopen heartbeat of the master" in out
     assert "no id collisions" in out
+
+
+def test_an_unreadable_eds_is_one_line_and_exit_2_from_check(tmp_path, capsys):
+    bad = tmp_path / "drive.eds"
+    bad.write_text("[1000]\nObjectType=banana\n")
+    assert main(["check", CFG, "--set", f"drivers.cia402.eds={bad}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"holocart: {bad}: not a readable EDS") and "\n" not in err

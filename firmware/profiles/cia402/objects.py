@@ -127,10 +127,15 @@ EMCY_PDO_LENGTH = (0x8210, 0x11)
 # --- the EDS ----------------------------------------------------------------------------------------
 @functools.lru_cache(maxsize=32)
 def _load(path: str, mtime: float, node_id: int) -> od.ObjectDictionary:
+    parser_log = logging.getLogger("canopen.objectdictionary.eds")
+    level = parser_log.level
+    parser_log.setLevel(logging.ERROR)        # its complaints would come before holocart's one line
     try:
         return canopen.import_od(path, node_id)
     except Exception as exc:   # a user's file: one line, whatever the parser raised
         raise ProtocolError(f"{path}: not a readable EDS: {type(exc).__name__}: {exc}") from None
+    finally:
+        parser_log.setLevel(level)
 
 
 def load_od(path: Path, node_id: int, channels: int = 1) -> od.ObjectDictionary:
