@@ -79,6 +79,7 @@ def test_holocart_check_prints_the_canopen_id_map_and_the_sync_budget(capsys):
     out = capsys.readouterr().out
     assert "per SYNC period (10 ms)" in out and "0x77F         drivers  CANopen heartbeat of the master" in out
     assert "no id collisions" in out
+    assert "   1 front_right   1.2 " in out          # the wheel table names node and channel
 
 
 def test_an_unreadable_eds_is_one_line_and_exit_2_from_check(tmp_path, capsys):

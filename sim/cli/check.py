@@ -34,7 +34,7 @@ def report(cfg: RobotConfig) -> dict:
     for i, w in enumerate(cfg.wheels):
         m = cfg.wheel_motor(i)
         wheels.append({
-            "slot": i, "name": w.name, "node_id": w.node_id, "x_m": w.position_m[0],
+            "slot": i, "name": w.name, "node_id": w.node_id, "channel": w.channel, "x_m": w.position_m[0],
             "y_m": w.position_m[1], "rolling_direction_deg": w.rolling_direction_deg,
             "roller_angle_deg": w.roller_angle_deg, "radius_m": w.radius_m, "inverted": w.inverted,
             "counts_per_rev": m.counts_per_wheel_rev, "free_speed_rad_s": m.free_speed_rad_s,
@@ -72,7 +72,9 @@ def format_report(r: dict, budget_text: str) -> str:
            f"{'r m':>6} {'inv':>3} {'counts/rev':>10} {'free rad/s':>10} {'peak N·m':>8}")
     lines.append(hdr)
     for w in r["wheels"]:
-        lines.append(f"{w['slot']:>4} {w['name']:<12} {w['node_id']:>4} {w['x_m']:>7.3f} {w['y_m']:>7.3f} "
+        node = f"{w['node_id']}.{w['channel']}" if w.get("channel", 1) != 1 or any(
+            x.get("channel", 1) != 1 for x in r["wheels"]) else str(w["node_id"])   # node.channel (dual-axis)
+        lines.append(f"{w['slot']:>4} {w['name']:<12} {node:>4} {w['x_m']:>7.3f} {w['y_m']:>7.3f} "
                      f"{w['rolling_direction_deg']:>6.1f} {w['roller_angle_deg']:>7.1f} {w['radius_m']:>6.3f} "
                      f"{'yes' if w['inverted'] else 'no':>3} {w['counts_per_rev']:>10} "
                      f"{w['free_speed_rad_s']:>10.1f} {w['peak_torque_nm']:>8.2f}")
