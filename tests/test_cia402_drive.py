@@ -312,3 +312,16 @@ def test_profile_velocity_follows_the_profile_acceleration_and_deceleration():
     r.rpdo(0x0F, 0)
     r.step(n=99)                                   # 0.1 s at 50 rad/s²
     assert abs(ax.cmd_rad_s - 5.0) < 0.06
+
+
+def test_a_constant_csv_target_is_reached_with_the_rpdo_deadline_off():
+    # the driver's reference must move although its watchdog is off (RPDO1's event timer 0) and
+    # the target never changes (it came with the controlword, before OPERATION ENABLED)
+    r = Rig("drivers.cia402.mode=cyclic_sync_velocity")
+    r.step(n=2)
+    r.start()
+    target = r.wire.units.velocity(4.0)
+    for cw in (0x06, 0x07, 0x0F):
+        r.rpdo(cw, target)
+    r.step(n=300)
+    assert r.drv.watchdog.timeout_s == float("inf") and abs(r.drv.speed_rad_s - 4.0) < 0.1

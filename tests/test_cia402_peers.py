@@ -183,6 +183,15 @@ def test_a_remote_node_master_remaps_sets_heartbeats_and_the_drive_follows(chann
             tp.trans_type = 1
             tp.enabled = True
             tp.save()
+            # RPDO1 in the other order: target velocity first, then the controlword
+            node.rpdo.read()
+            rp = node.rpdo[1]
+            rp.clear()
+            rp.add_variable(0x60FF)
+            rp.add_variable(0x6040)
+            rp.trans_type = 255
+            rp.enabled = True
+            rp.save()
             node.sdo[0x1017].raw = 40
             node.sdo[0x1016][1].raw = (100 << 16) | 150                  # watch node 100 (this master), 150 ms
             beats: list[float] = []
@@ -197,10 +206,15 @@ def test_a_remote_node_master_remaps_sets_heartbeats_and_the_drive_follows(chann
             wait_for(lambda: len(beats) >= 11, "ten heartbeat periods")
             gaps = sorted(b - a for a, b in zip(beats, beats[1:]))
             assert abs(gaps[len(gaps) // 2] - 0.040) < 0.005             # the median gap: 0x1017 = 40 ms
-            # enable over SDO, then lose the master's heartbeat: 0x6007 = 2 disables the voltage
+            # enable through the remapped RPDO1, then lose the master's heartbeat: 0x6007 = 2
+            # disables the voltage
             for cw in (0x06, 0x07, 0x0F):
-                node.sdo[0x6040].raw = cw
+                rp[1].raw = cw
+                rp[0].raw = round(4.0 * d.drv.wire.units.vel_per_rad_s)
+                rp.transmit()
+                wait_for(lambda: d.drv.wire._cw == cw, f"controlword 0x{cw:02X} through the new map")
             assert d.drv.enabled
+            wait_for(lambda: abs(d.drv.speed_rad_s - 4.0) < 0.2, "the target velocity through the new map")
             emcys: list[int] = []
             net.subscribe(0x081, lambda _i, data, _t: emcys.append(struct.unpack_from("<H", data)[0]))
             hb.stop()

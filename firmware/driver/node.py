@@ -555,7 +555,10 @@ class MotorDriver(Node):
         # setpoint interval; one tick for a stop ramp or a lone setpoint)
         span = self.period_s
         sp_dt = self._sp_dt
-        if span < sp_dt <= self.watchdog.timeout_s and not self._braking and self._input_ramp is None:
+        # (a first setpoint has no interval: sp_dt is infinite, which a watchdog that is off
+        # must not take for one, or the reference would never move)
+        if span < sp_dt <= self.watchdog.timeout_s and sp_dt != math.inf and not self._braking \
+                and self._input_ramp is None:
             span = sp_dt
         est.follow(closed, t, now, span)
 
