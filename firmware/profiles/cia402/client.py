@@ -55,7 +55,7 @@ from holocart.firmware.errors import ProtocolError
 from holocart.firmware.profiles.cia402 import objects as o
 from holocart.firmware.profiles.cia402.objects import CW, State
 from holocart.firmware.profiles.cia402.pdo import INVALID
-from holocart.firmware.profiles.cia402.units import AxisUnits
+from holocart.firmware.profiles.cia402.units import AxisUnits, quick_stop_decel
 
 if TYPE_CHECKING:
     from canopen import objectdictionary as od
@@ -84,11 +84,6 @@ class PdoPlan:
     tpdos: tuple[tuple[int, tuple[Entry, ...]], ...]
     n_rpdo: int                                    # PDOs the EDS has
     n_tpdo: int
-
-
-def quick_stop_decel(cfg: RobotConfig, slot: int) -> int:
-    """0x6085 for the wheel in `slot`: `drivers.stop_ramp_rad_s2` in device units per second."""
-    return max(1, min(0xFFFFFFFF, round(cfg.drivers.stop_ramp_rad_s2 * AxisUnits(cfg, slot).vel_per_rad_s)))
 
 
 def _pack(objs: list[Entry]) -> list[list[Entry]]:

@@ -60,7 +60,7 @@ from holocart.firmware.errors import ProtocolError
 from holocart.firmware.profiles.cia402 import objects as o
 from holocart.firmware.profiles.cia402.objects import CW, State
 from holocart.firmware.profiles.cia402.pdo import Pdo, read_pdos, read_u
-from holocart.firmware.profiles.cia402.units import AxisUnits
+from holocart.firmware.profiles.cia402.units import AxisUnits, quick_stop_decel
 from holocart.firmware.runtime.node import Periodic
 
 if TYPE_CHECKING:
@@ -242,7 +242,6 @@ class Cia402DriverWire:
             if index in self.od:
                 self.local.data_store.setdefault(index, {})[0] = struct.pack(fmt, value)
         if o.QS_DECEL in self.od:      # the quick stop deceleration: the drivers' stop ramp
-            from holocart.firmware.profiles.cia402.client import quick_stop_decel
             self.local.data_store.setdefault(o.QS_DECEL, {})[0] = struct.pack("<I", quick_stop_decel(self.cfg, self.driver.slot))
         self.state = State.SWITCH_ON_DISABLED      # NOT READY -> SWITCH ON DISABLED (transition 1)
         # the configured mode of operation from power-on (a master writes 0x6060 anyway)

@@ -14,7 +14,7 @@ import math
 
 from holocart.firmware.config import RobotConfig
 
-__all__ = ["AxisUnits"]
+__all__ = ["AxisUnits", "quick_stop_decel"]
 
 
 class AxisUnits:
@@ -54,3 +54,8 @@ class AxisUnits:
 
     def wheel_nm(self, torque: float) -> float:
         return self.sign * torque * self.rated_nm / 1000.0
+
+
+def quick_stop_decel(cfg: RobotConfig, slot: int) -> int:
+    """0x6085 for the wheel in `slot`: `drivers.stop_ramp_rad_s2` in device units per second."""
+    return max(1, min(0xFFFFFFFF, round(cfg.drivers.stop_ramp_rad_s2 * AxisUnits(cfg, slot).vel_per_rad_s)))
