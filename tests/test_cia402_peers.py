@@ -201,7 +201,7 @@ def test_a_remote_node_master_remaps_sets_heartbeats_and_the_drive_follows(chann
             hb = net.send_periodic(0x764, b"\x05", 0.05)                 # the master's heartbeat
             wait_for(lambda: tp.is_received, "the remapped TPDO1")
             assert len(tp.data) == 6
-            sw, pos = struct.unpack("<Hi", bytes(tp.data))
+            sw, _pos = struct.unpack("<Hi", bytes(tp.data))
             assert sw & 0x4F == 0x40                                     # SWITCH ON DISABLED
             wait_for(lambda: len(beats) >= 11, "ten heartbeat periods")
             gaps = sorted(b - a for a, b in zip(beats, beats[1:]))
@@ -212,7 +212,7 @@ def test_a_remote_node_master_remaps_sets_heartbeats_and_the_drive_follows(chann
                 rp[1].raw = cw
                 rp[0].raw = round(4.0 * d.drv.wire.units.vel_per_rad_s)
                 rp.transmit()
-                wait_for(lambda: d.drv.wire._cw == cw, f"controlword 0x{cw:02X} through the new map")
+                wait_for(lambda cw=cw: d.drv.wire._cw == cw, f"controlword 0x{cw:02X} through the new map")
             assert d.drv.enabled
             wait_for(lambda: abs(d.drv.speed_rad_s - 4.0) < 0.2, "the target velocity through the new map")
             emcys: list[int] = []

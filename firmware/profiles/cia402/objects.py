@@ -20,7 +20,7 @@ from holocart.firmware.errors import ProtocolError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["State", "SW_MASKS", "STATUS_BITS", "CW", "decode_controlword", "load_od", "axis_sub",
+__all__ = ["State", "SW_MASKS", "CW", "state_of", "statusword_of", "decode_controlword", "load_od", "axis_sub",
            "REQUIRED", "SUPPORTED_MODES", "PV", "CSV", "NMT_PREOP", "NMT_OPERATIONAL", "NMT_STOPPED",
            "NMT_BOOTUP", "EMCY_CODES"]
 
