@@ -70,10 +70,10 @@ def _config_value(cfg: Any, path: str) -> float:
     return float(obj)
 
 
-def static_budget(cfg: Any, proto: Any = None, cia402: bool = True) -> Budget:
+def static_budget(cfg: Any, proto: Any = None) -> Budget:
     """The static bus budget of a RobotConfig (rates from the config, frames from the DBC; a robot
     on CiA 402 drives: bus/canopen_budget.py)."""
-    if cia402 and proto is None and cfg.drivers.protocol == "cia402":
+    if proto is None and cfg.drivers.protocol == "cia402":
         from holocart.bus.canopen_budget import cia402_budget
 
         return cia402_budget(cfg)

@@ -10,16 +10,15 @@ before the bus is full (worst case), which is what decides a CiA 402 robot's con
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 from holocart.bus import canopen_ids as ids
 from holocart.bus.bits import stuffed_bounds
-from holocart.bus.budget import WARN_PCT, Budget, BudgetRow, static_budget
+from holocart.bus.budget import WARN_PCT, Budget, BudgetRow
+from holocart.bus.hostframes import host_codecs
 
-__all__ = ["cia402_budget", "HOST_KINDS"]
-
-#: holocart's host frames the budget keeps from the DBC's own (the driver frames are not sent)
-HOST_KINDS = ("TwistCommand", "ControllerState", "OdomPose", "OdomTwist")
+__all__ = ["cia402_budget"]
 
 
 def _row(name: str, messages: list[str], cob_ids: list[int], rate: float, source: str, dlc: int,
@@ -55,8 +54,11 @@ def cia402_budget(cfg: Any) -> Budget:
     if c.master_heartbeat_ms:
         rows.append(_row("MasterHeartbeat", ["Heartbeat_master"], [ids.HEARTBEAT_BASE + c.master_node_id],
                          1000.0 / c.master_heartbeat_ms, "drivers.cia402.master_heartbeat_ms", 1, bitrate))
-    host = static_budget(cfg, cia402=False)
-    rows += [r for r in host.rows if r.name in HOST_KINDS]
+    for h in host_codecs(cfg.host_id_base):      # the host frames with a rate (HcRate): twist, state, odometry
+        source = h.attributes.get("HcRate", "") or ""
+        if source:
+            rate = float(functools.reduce(getattr, source.split("."), cfg))
+            rows.append(_row(h.kind, [h.name], [h.frame_id], rate, source, h.length, bitrate))
     rows.sort(key=lambda r: min(r.ids))
     best_bps = sum(r.frames_per_s * r.best_bits for r in rows)
     worst_bps = sum(r.frames_per_s * r.worst_bits for r in rows)
