@@ -55,6 +55,7 @@ class Budget:
     worst_pct: float
     warning: str | None
     events: tuple[str, ...]     # event-driven message kinds, not in the budget
+    notes: tuple[str, ...] = ()  # what else the protocol's budget says (CiA 402: per SYNC period)
 
     def row(self, name: str) -> BudgetRow:
         for r in self.rows:
@@ -73,7 +74,11 @@ def _config_value(cfg: Any, path: str) -> float:
 def static_budget(cfg: Any, proto: Any = None) -> Budget:
     """The static bus budget of a RobotConfig (rates from the config, frames from the DBC; with
     `drivers.protocol` odrive, the host frames from holocart.dbc and the axes' frames from
-    ODrive's DBC, see _odrive_rows)."""
+    ODrive's DBC, see _odrive_rows; a robot on CiA 402 drives: bus/canopen_budget.py)."""
+    if proto is None and cfg.drivers.protocol == "cia402":
+        from holocart.bus.canopen_budget import cia402_budget
+
+        return cia402_budget(cfg)
     odrive = proto is None and getattr(cfg.drivers, "protocol", "holocart") == "odrive"
     if proto is None:
         from holocart.bus.hostframes import holocart_protocol, host_protocol
@@ -219,6 +224,7 @@ def format_budget(budget: Budget) -> str:
     out.append(fmt(total))
     if budget.events:
         out.append(f"event frames (not budgeted): {', '.join(budget.events)}")
+    out += list(budget.notes)
     if budget.warning:
         out.append(f"warning: {budget.warning}")
     return "\n".join(out)
