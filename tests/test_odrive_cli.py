@@ -18,6 +18,9 @@ from holocart.sim.cli.main import main
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = sorted((ROOT / "configs").glob("*.yaml"))
 ODRIVE = ROOT / "configs" / "mecanum4_odrive.yaml"
+#: robots one axis per node, which any drivers protocol can drive (a dual-axis CANopen robot such
+#: as mecanum4_zlac cannot be an ODrive robot: its config error is tested below)
+SINGLE_AXIS = [c for c in CONFIGS if "channel: 2" not in c.read_text()]
 
 
 def test_dbc_profile_odrive_prints_odrives_table_at_a_node(capsys):
@@ -93,7 +96,7 @@ def _final_odometry_error(out: Path) -> float:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("robot", [c for c in CONFIGS if c != ODRIVE], ids=lambda p: p.stem)   # (it is one)
+@pytest.mark.parametrize("robot", [c for c in SINGLE_AXIS if c != ODRIVE], ids=lambda p: p.stem)   # (it is one)
 def test_set_drivers_protocol_odrive_works_on_every_shipped_config(tmp_path, capsys, robot):
     assert main(["check", str(robot), "--set", "drivers.protocol=odrive"]) == 0
     assert "ODrive node" in capsys.readouterr().out
@@ -102,6 +105,15 @@ def test_set_drivers_protocol_odrive_works_on_every_shipped_config(tmp_path, cap
                  "--seed", "0"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert all(c["passed"] for c in summary["expectations"]["checks"])
+
+
+def test_a_dual_axis_robot_set_to_odrive_is_a_one_line_error(capsys):
+    dual = [c for c in CONFIGS if c not in SINGLE_AXIS]
+    assert dual
+    for robot in dual:
+        assert main(["check", str(robot), "--set", "drivers.protocol=odrive"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and robot.name in err[0] and "channel" in err[0], err
 
 
 @pytest.mark.slow
