@@ -22,13 +22,20 @@ python-can's ``virtual`` interface, but:
   ``receive_own_messages=True``. ``can_filters`` work (applied on delivery, like hardware filters:
   a frame a bus does not accept is never queued for it). Who receives a frame of a given id from
   a given sender is worked out once and cached (a "route"), so filters cost nothing per frame.
+* **frames as tuples inside**: on the wire and in the receive queues a frame is one immutable
+  tuple, shared by every receiver, ``(timestamp, arbitration_id, data bytes, is_extended_id,
+  is_remote_frame, dlc, is_rx)`` (:data:`FRAME_FIELDS`). A :class:`can.Message` is built only
+  where python-can's API hands one out: ``recv()`` builds a fresh one for its caller (so a
+  receiver may keep or change it), :func:`message` builds one from a tuple. Code that lives next
+  to the bus in the same process reads the tuples themselves: ``recv_frames(limit)`` drains the
+  queue in one call, ``send_data(id, data)`` queues a standard data frame without a Message
+  (the firmware nodes and the bench use both; any other python-can bus gets Messages).
 * **monitoring**: ``bus.set_monitor(fn)`` turns a bus into a passive listener of the wire:
-  ``fn(msg)`` is called with the shared received copy of every frame as it completes (a log's
-  ``list.append`` will do); the exact bits of those frames are in the channel's statistics.
-* **fast**: one :class:`can.Message` copy per frame, *shared by all receivers*: received messages
-  must be treated as read-only (never mutate ``msg.data`` or ``msg.timestamp`` of a received
-  message; copy it first). ``recv()`` is overridden and never blocks: simulated time does not pass
-  while waiting, so with nothing delivered yet it returns ``None`` whatever the timeout.
+  ``fn(frame)`` is called with the frame tuple of every frame as it completes (a log's
+  ``list.append`` will do; :func:`message` turns one into a Message); the exact bits of those
+  frames are in the channel's statistics.
+* ``recv()`` is overridden and never blocks: simulated time does not pass while waiting, so with
+  nothing delivered yet it returns ``None`` whatever the timeout.
 * **statistics**: every channel counts frames, bits and busy time exactly, per id
   (:class:`ChannelStats`), for the bench's bus-load report.
 
@@ -128,6 +135,29 @@ _INF = float("inf")
 _EXT_KEY = 1 << 29  # route key of a 29-bit id: aid | _EXT_KEY (a standard id is its own key)
 _new_message = Message.__new__
 
+#: a delivered frame: one tuple, shared by every receiver (see the module docstring)
+FRAME_FIELDS = ("timestamp", "arbitration_id", "data", "is_extended_id", "is_remote_frame", "dlc", "is_rx")
+Frame = tuple[float, int, bytes, bool, bool, int, bool]
+
+
+def message(frame: Frame, channel: Any = None) -> Message:
+    """The :class:`can.Message` of a frame tuple (a new one each call), on ``channel``."""
+    ts, aid, data, ext, rtr, dlc, is_rx = frame
+    msg = _new_message(Message)
+    msg.timestamp = ts
+    msg.arbitration_id = aid
+    msg.is_extended_id = ext
+    msg.is_remote_frame = rtr
+    msg.is_error_frame = False
+    msg.channel = channel
+    msg.dlc = dlc
+    msg.data = bytearray(data)
+    msg.is_fd = False
+    msg.is_rx = is_rx
+    msg.bitrate_switch = False
+    msg.error_state_indicator = False
+    return msg
+
 
 class LockstepChannel:
     """One simulated CAN wire shared by every LockstepBus opened on the same channel name.
@@ -143,7 +173,7 @@ class LockstepChannel:
         self.default_clock = clock is None  # a ManualClock the channel made itself
         self.buses: list[LockstepBus] = []
         self.stats = ChannelStats()
-        self._monitors: tuple[Callable[[Message], object], ...] = ()
+        self._monitors: tuple[Callable[[Frame], object], ...] = ()
         self._reset_wire()
 
     def _reset_wire(self) -> None:
@@ -193,7 +223,7 @@ class LockstepChannel:
     def _route(self, sender: "LockstepBus", key: int, aid: int, ext: bool) -> tuple:
         """The receivers of a frame (aid, ext) sent by `sender`, as queue appends; cached on the
         sender. Monitoring buses are not in it (they get every frame through their monitor)."""
-        out: list[Callable[[Message], object]] = []
+        out: list[Callable[[Frame], object]] = []
         for b in self.buses:
             if b._monitor is not None:
                 continue
@@ -202,7 +232,7 @@ class LockstepChannel:
                     out.append(b._append_own)
             elif b._accepts(aid, ext):
                 out.append(b._rx.append)
-        route: tuple[Callable[[Message], object], ...] = tuple(out)
+        route: tuple[Callable[[Frame], object], ...] = tuple(out)
         sender._routes[key] = route
         return route
 
@@ -263,20 +293,8 @@ class LockstepChannel:
         st.bits_per_id[aid] = st.bits_per_id.get(aid, 0) + bits
         if end - submit > st.max_latency_s:
             st.max_latency_s = end - submit
-        # one copy per frame, shared by every receiver (read-only for them)
-        rx = _new_message(Message)
-        rx.timestamp = end
-        rx.arbitration_id = aid
-        rx.is_extended_id = ext
-        rx.is_remote_frame = rtr
-        rx.is_error_frame = False
-        rx.channel = self.name
-        rx.dlc = dlc
-        rx.data = bytearray(data)
-        rx.is_fd = False
-        rx.is_rx = True
-        rx.bitrate_switch = False
-        rx.error_state_indicator = False
+        # one immutable tuple per frame, shared by every receiver
+        rx = (end, aid, data, ext, rtr, dlc, True)
         # filters were applied when the route was made; unknown (sender, id) pairs are routed once
         key = aid | _EXT_KEY if ext else aid
         route = sender._routes.get(key)
@@ -291,8 +309,6 @@ class LockstepChannel:
         return (f"<LockstepChannel {self.name!r} {self.bitrate} bit/s, {len(self.buses)} buses, "
                 f"{self.pending} pending>")
 
-
-_MESSAGE_SLOTS = tuple(s for s in Message.__slots__ if s != "__weakref__")
 
 _channels: dict[str, LockstepChannel] = {}
 _channels_lock = threading.Lock()
@@ -370,10 +386,10 @@ class LockstepBus(BusABC):
         self._own = bool(receive_own_messages)
         self.tx_queue_len = int(tx_queue_len)
         self._tx_pending = 0
-        self._rx: deque[Message] = deque()
+        self._rx: deque[Frame] = deque()
         self._matchers: tuple | None = None
         self._routes: dict[int, tuple] = {}   # route key -> receivers' appends (see _route)
-        self._monitor: Callable[[Message], object] | None = None
+        self._monitor: Callable[[Frame], object] | None = None
         super().__init__(channel=name, can_filters=can_filters, **kwargs)
         ch.buses.append(self)
         ch._routes_changed()
@@ -395,7 +411,26 @@ class LockstepBus(BusABC):
             ch.now = now
         if len(msg.data) > 8 or msg.is_fd or msg.is_error_frame or self._is_shutdown or not 0 <= msg.dlc <= 15:
             self._refuse(msg)
-        data = bytes(msg.data)  # the frame as it is now: the sender may reuse its Message
+        # bytes(): the frame as it is now, the sender may reuse its Message
+        self._queue(ch, now, msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_remote_frame, msg.dlc)
+
+    def send_data(self, arbitration_id: int, data: bytes) -> None:
+        """``send()`` of a standard (11-bit) data frame given as its id and payload, without a
+        :class:`can.Message` (for code next to the bus; same checks, same errors)."""
+        ch = self._ch
+        now = self._clock()
+        if now >= ch.next_event or now < ch.now:
+            ch.advance(now)
+        else:
+            ch.now = now
+        n = len(data)
+        if n > 8 or self._is_shutdown:
+            self._refuse(message((now, arbitration_id, data, False, False, n, False)))
+        self._queue(ch, now, arbitration_id, data if data.__class__ is bytes else bytes(data), False, False, n)
+
+    def _queue(self, ch: LockstepChannel, now: float, aid: int, data: bytes, ext: bool, rtr: bool,
+               dlc: int) -> None:
+        """Put a checked frame on the wire's arrival queue at `now`."""
         if self._tx_pending >= self.tx_queue_len:
             ch.stats.dropped_tx += 1
             raise CanOperationError(f"lockstep {ch.name}: transmit queue full "
@@ -403,13 +438,11 @@ class LockstepBus(BusABC):
         st = ch.stats
         if st.started_s is None:
             st.started_s = now
-        ch._seq += 1
-        aid = msg.arbitration_id
-        ext, rtr, dlc = msg.is_extended_id, msg.is_remote_frame, msg.dlc
+        seq = ch._seq = ch._seq + 1
         if ext or rtr:
-            order = arbitration_key(aid, ext, rtr) << _SEQ_BITS | ch._seq
+            order = arbitration_key(aid, ext, rtr) << _SEQ_BITS | seq
         else:
-            order = aid << (21 + _SEQ_BITS) | ch._seq
+            order = aid << (21 + _SEQ_BITS) | seq
         bits = frame_bits(aid, data, ext, rtr, dlc)
         ch._arrivals.append((order, now, self, bits, aid, ext, rtr, dlc, data))
         self._tx_pending += 1
@@ -435,8 +468,27 @@ class LockstepBus(BusABC):
             ch.now = now
         rx = self._rx
         if rx:
-            return rx.popleft()
+            return message(rx.popleft(), self.channel_name)
         return None
+
+    def recv_frames(self, limit: int = 256) -> list[Frame]:
+        """Up to `limit` delivered frames as tuples (see :data:`FRAME_FIELDS`), oldest first, in
+        one call; [] when none has arrived."""
+        ch = self._ch
+        now = self._clock()
+        if now >= ch.next_event or now < ch.now:
+            ch.advance(now)
+        else:
+            ch.now = now
+        rx = self._rx
+        if not rx:
+            return []
+        if len(rx) <= limit:
+            out = list(rx)
+            rx.clear()
+            return out
+        pop = rx.popleft
+        return [pop() for _ in range(limit)]
 
     def _recv_internal(self, timeout: float | None):
         return self.recv(timeout), True
@@ -468,14 +520,9 @@ class LockstepBus(BusABC):
     def _accept(self, msg: Message) -> bool:
         return self._accepts(msg.arbitration_id, msg.is_extended_id)
 
-    def _append_own(self, rx: Message) -> None:
-        """Deliver a frame this bus sent back to itself: a private copy with is_rx=False."""
-        own = _new_message(Message)
-        for slot in _MESSAGE_SLOTS:
-            setattr(own, slot, getattr(rx, slot))
-        own.data = bytearray(rx.data)
-        own.is_rx = False
-        self._rx.append(own)
+    def _append_own(self, rx: Frame) -> None:
+        """Deliver a frame this bus sent back to itself, with is_rx=False."""
+        self._rx.append(rx[:6] + (False,))
 
     @property
     def receive_own_messages(self) -> bool:
@@ -486,12 +533,12 @@ class LockstepBus(BusABC):
         self._own = bool(value)
         self._ch._routes_changed()
 
-    def set_monitor(self, fn: Callable[[Message], object] | None) -> None:
-        """Listen to the whole wire: ``fn(msg)`` for every frame as it completes (the shared,
-        read-only received copy), in wire order, frames this bus sent included; their exact
-        lengths add up in ``stats.bits``. A monitoring bus queues nothing for ``recv`` (which
-        still runs the wire up to the clock, and returns None). ``None`` makes it an ordinary
-        receiver again."""
+    def set_monitor(self, fn: Callable[[Frame], object] | None) -> None:
+        """Listen to the whole wire: ``fn(frame)`` for every frame as it completes (its shared
+        frame tuple, see :data:`FRAME_FIELDS`; :func:`message` makes a Message of it), in wire
+        order, frames this bus sent included; their exact lengths add up in ``stats.bits``. A
+        monitoring bus queues nothing for ``recv`` (which still runs the wire up to the clock,
+        and returns None). ``None`` makes it an ordinary receiver again."""
         self._monitor = fn
         self._ch._routes_changed()
 
@@ -563,5 +610,5 @@ class LockstepBus(BusABC):
         return len(self._rx)
 
 
-__all__ = ["ChannelStats", "LockstepBus", "LockstepChannel", "ManualClock", "arbitration_key",
-           "channels", "close_all", "close_channel", "get_channel", "reset_channel"]
+__all__ = ["ChannelStats", "FRAME_FIELDS", "Frame", "LockstepBus", "LockstepChannel", "ManualClock",
+           "arbitration_key", "channels", "close_all", "close_channel", "get_channel", "message", "reset_channel"]
