@@ -210,19 +210,19 @@ def test_a_monitor_hears_every_frame_in_wire_order_and_queues_nothing(clock):
         tx.send(_msg(aid))
     tap.send(_msg(0x7F0))                    # a monitor's own frames are on the wire too
     clock.set(0.01)
-    got = _drain(rx)
-    assert [m.arbitration_id for m in heard] == [0x010, 0x081, 0x300, 0x7F0]
-    assert [m.arbitration_id for m in got] == [0x010, 0x081, 0x300, 0x7F0]
-    assert all(a is b for a, b in zip(heard, got))  # the one shared received copy
+    got = rx.recv_frames()
+    assert [f[1] for f in heard] == [0x010, 0x081, 0x300, 0x7F0]
+    assert [f[1] for f in got] == [0x010, 0x081, 0x300, 0x7F0]
+    assert all(a is b for a, b in zip(heard, got))  # the one shared frame tuple
     assert tap.recv(0) is None and tap.pending_rx() == 0
-    assert tap.stats.bits == sum(frame_bits(m.arbitration_id, m.data) for m in heard)
+    assert tap.stats.bits == sum(frame_bits(f[1], f[2]) for f in heard)
     tap.set_monitor(None)                    # an ordinary receiver again
     tx.send(_msg(0x020))
     clock.set(0.02)
     assert [m.arbitration_id for m in _drain(tap)] == [0x020] and len(heard) == 4
 
 
-def test_receivers_share_one_copy_and_the_sender_may_reuse_its_message(clock):
+def test_receivers_share_one_frame_and_recv_hands_each_a_message_of_its_own(clock):
     tx, r1, r2 = _bus(clock), _bus(clock), _bus(clock)
     msg = _msg(0x81, bytearray(b"\x01" * 8))
     tx.send(msg)
@@ -230,8 +230,41 @@ def test_receivers_share_one_copy_and_the_sender_may_reuse_its_message(clock):
     msg.timestamp = 99.0
     clock.set(0.01)
     a, b = r1.recv(0), r2.recv(0)
-    assert a is b  # shared, read-only for receivers
-    assert a is not msg and bytes(a.data) == b"\x01" * 8 and a.timestamp < 0.01
+    assert a is not b and a is not msg  # each receiver may keep or change its Message
+    assert bytes(a.data) == bytes(b.data) == b"\x01" * 8 and a.timestamp == b.timestamp < 0.01
+    assert a.is_rx and a.channel == r1.channel_name and a.dlc == 8 and not a.is_extended_id
+    a.data[0] = 0x55                         # changes nothing for the other receiver
+    assert b.data[0] == 0x01
+
+
+def test_frame_tuples_round_trip_and_send_data_is_send(clock):
+    tx, rx, own = _bus(clock), _bus(clock), _bus(clock, receive_own_messages=True)
+    tx.send(_msg(0x123, b"\x01\x02"))
+    tx.send_data(0x124, bytearray(b"\x03\x04\x05"))  # same frame as send(), without a Message
+    own.send_data(0x010, b"")
+    clock.set(0.01)
+    frames = rx.recv_frames()
+    assert [(f[1], f[2], f[3], f[4], f[5], f[6]) for f in frames] == [
+        (0x010, b"", False, False, 0, True), (0x123, b"\x01\x02", False, False, 2, True),
+        (0x124, b"\x03\x04\x05", False, False, 3, True)]
+    assert all(type(f[2]) is bytes for f in frames)   # immutable payloads: safe to share
+    assert rx.recv_frames() == [] and rx.recv(0) is None
+    assert [(f[1], f[6]) for f in own.recv_frames()] == [(0x010, False), (0x123, True), (0x124, True)]
+    m = lockstep.message(frames[1], "ch")
+    assert (m.arbitration_id, bytes(m.data), m.dlc, m.channel, m.is_rx) == (0x123, b"\x01\x02", 2, "ch", True)
+    assert m.timestamp == frames[1][0]
+    with pytest.raises(ValueError, match="at most 8 data bytes"):
+        tx.send_data(0x125, bytes(9))
+
+
+def test_recv_frames_hands_out_at_most_limit_oldest_first(clock):
+    tx, rx = _bus(clock), _bus(clock)
+    for i in range(5):
+        tx.send(_msg(0x100 + i))
+    clock.set(0.01)
+    assert [f[1] for f in rx.recv_frames(2)] == [0x100, 0x101]
+    assert rx.pending_rx() == 3
+    assert [f[1] for f in rx.recv_frames(10)] == [0x102, 0x103, 0x104]
 
 
 def test_channels_are_shared_by_name_and_isolated_otherwise(clock):

@@ -15,6 +15,7 @@ import can
 from can.typechecking import CanFilter
 
 from holocart.bus.codec import MessageCodec, Protocol
+from holocart.bus.lockstep import LockstepBus, message
 
 log = logging.getLogger(__name__)
 
@@ -68,9 +69,16 @@ class Node:
 
     # --- receive side ("interrupt") ---------------------------------------------------------------
     def poll(self, now: float, limit: int = 256) -> int:
-        """Drain up to `limit` pending frames from the bus into on_frame; returns how many."""
+        """Drain up to `limit` pending frames from the bus into on_frame; returns how many.
+
+        On the lockstep bus itself (``recv_frames`` hands out frame tuples, see bus.lockstep) a
+        standard data frame goes straight to its handler without a can.Message; anything else,
+        and every frame of any other bus, goes through on_frame."""
+        bus = self.bus
+        if isinstance(bus, LockstepBus):   # (not a proxy of one: a proxy's own recv must run)
+            return self._poll_frames(bus.recv_frames, limit)
         n = 0
-        recv = self.bus.recv
+        recv = bus.recv
         while n < limit:
             try:
                 msg = recv(0.0)
@@ -83,6 +91,32 @@ class Node:
             self.on_frame(msg)
             n += 1
         return n
+
+    def _poll_frames(self, recv_frames, limit: int) -> int:
+        """poll() over frame tuples (timestamp, id, data, extended, remote, dlc, is_rx): the
+        checks of on_frame, in the same order, for the common case inline."""
+        try:
+            frames = recv_frames(limit)
+        except (can.CanError, OSError) as exc:
+            self.rejected["bus_error"] += 1
+            log.debug("%s: recv failed: %s", self.name, exc)
+            return 0
+        handlers = self.handlers
+        by_id = self._codec_by_id
+        for frame in frames:
+            ts, aid, data, ext, rtr, dlc, _ = frame
+            handler = handlers.get(aid)
+            codec = by_id(aid) if handler is not None and not ext and not rtr else None
+            if handler is None or codec is None or len(data) != codec.length or dlc != codec.length:
+                self.on_frame(message(frame))   # the rare case: counted exactly as on_frame does
+                continue
+            self.rx_frames += 1
+            try:
+                handler(codec.decode_seq(data), ts)
+            except Exception:  # a handler bug must not stop the node; count and log it
+                self.rejected["handler_error"] += 1
+                log.exception("%s: handler for 0x%03x failed", self.name, aid)
+        return len(frames)
 
     def on_frame(self, msg: can.Message) -> None:
         """Classify, decode and hand the frame to its handler; bad frames are counted, never raised."""
@@ -139,12 +173,21 @@ class Node:
 
     # --- transmit side ----------------------------------------------------------------------------
     def send(self, codec: MessageCodec, values, now: float) -> bool:
-        """Encode `values` (signal order) with `codec` and send; failures are counted, not raised."""
-        msg, saturated = codec.message_seq_checked(values, now)
-        if saturated:
-            self.tx_saturations += 1
+        """Encode `values` (signal order) with `codec` and send; failures are counted, not raised.
+        The lockstep bus takes the payload without a can.Message (``send_data``); it stamps the
+        frame with its own clock, which reads `now` during a tick."""
+        bus = self.bus
         try:
-            self.bus.send(msg)
+            if isinstance(bus, LockstepBus):
+                data, saturated = codec.encode_seq_checked(values)
+                if saturated:
+                    self.tx_saturations += 1
+                bus.send_data(codec.frame_id, data)
+            else:
+                msg, saturated = codec.message_seq_checked(values, now)
+                if saturated:
+                    self.tx_saturations += 1
+                bus.send(msg)
         except (can.CanError, OSError) as exc:
             self.tx_errors += 1
             log.debug("%s: send 0x%03x failed: %s", self.name, codec.frame_id, exc)

@@ -23,7 +23,7 @@ import numpy as np
 from holocart.bus.bits import frame_bits
 from holocart.bus.factory import open_bus
 from holocart.bus.faults import FaultInjector
-from holocart.bus.lockstep import LockstepBus, get_channel, reset_channel
+from holocart.bus.lockstep import LockstepBus, get_channel, message, reset_channel
 from holocart.firmware.config import ConfigError, RobotConfig
 from holocart.firmware.controller.node import MotionController
 from holocart.firmware.driver.node import MotorDriver
@@ -46,7 +46,8 @@ class WireTap:
     """Every frame on the bus, as seen by a passive listener: the log and the load figures.
 
     On the lockstep bus the tap is a wire monitor (`LockstepBus.set_monitor`): the channel hands
-    it every frame as it completes and queues nothing for it, and the bits come from the
+    it every frame as it completes (its frame tuple, kept as is: a can.Message is made only for
+    whoever asks for `RunResult.frames`) and queues nothing for it, and the bits come from the
     channel's exact statistics. On any other bus (virtual, socketcan: real time, `sim_interface`)
     it receives frames like a node and works out each frame's length itself. Either way
     `drain(now)` books the frames that ended by `now` at `now`: the same log and load figures.
@@ -55,7 +56,7 @@ class WireTap:
     def __init__(self, bus: can.BusABC, bitrate: int):
         self.bus = bus
         self.bitrate = bitrate
-        self.frames: list[can.Message] = []
+        self.frames: list = []   # frame tuples (lockstep) or can.Messages (any other bus)
         self.bits_total = 0
         self._window: list[tuple[float, int]] = []   # (drain time, bits booked then)
         self._wstart = 0
@@ -111,10 +112,13 @@ class WireTap:
 
 @dataclass
 class RunResult:
-    """What a run produced: telemetry columns, frames on the wire, timings and counters."""
+    """What a run produced: telemetry columns, frames on the wire, timings and counters.
+
+    `wire` holds the frames as the tap kept them (lockstep frame tuples, see bus.lockstep, or
+    can.Messages); `frames` is the same as can.Messages, made on first use."""
 
     telemetry: dict
-    frames: list
+    wire: list
     wall_s: float
     sim_s: float
     event_times: list[float]
@@ -126,6 +130,17 @@ class RunResult:
     overruns: int = 0
     realtime_policy: dict | None = None   # what the host granted a real-time run (firmware.realtime)
     event_slots: list | None = None       # the wheel slot each event acted on (None: no wheel)
+
+    channel: str | None = None             # the lockstep channel the frames were heard on
+    _messages: list | None = None
+
+    @property
+    def frames(self) -> list[can.Message]:
+        """Every frame on the wire, in order, as can.Messages."""
+        if self._messages is None:
+            w = self.wire
+            self._messages = [message(f, self.channel) for f in w] if w and isinstance(w[0], tuple) else list(w)
+        return self._messages
 
     @property
     def real_time_factor(self) -> float:
@@ -320,14 +335,15 @@ class Bench:
         nodes = {"controller": self.controller.counters(),
                  **{f"driver{i}": d.counters() for i, d in enumerate(self.drivers)}}
         cfg = self.cfg
-        return RunResult(telemetry=tel, frames=self.tap.frames, wall_s=wall, sim_s=self.duration_s,
+        return RunResult(telemetry=tel, wire=self.tap.frames, wall_s=wall, sim_s=self.duration_s,
                          event_times=self.event_times, bus_bits=self.tap.bits_total,
                          bus_load_peak_pct=self.tap.peak_pct, scheduler_stats=stats, nodes=nodes,
                          start_pose=(cfg.plant.initial_pose[0], cfg.plant.initial_pose[1],
                                      math.radians(cfg.plant.initial_pose[2])),
                          overruns=overruns, realtime_policy=granted.as_dict() if granted else None,
                          event_slots=[None if e.wheel is None else self._wheel_slot(e.wheel)
-                                      for e in self.scenario.events])
+                                      for e in self.scenario.events],
+                         channel=getattr(self.tap.bus, "channel_name", None))
 
     def _schedule(self, progress) -> Scheduler:
         """Every task of the run on one scheduler, in the order that makes an instant consistent."""

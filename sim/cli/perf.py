@@ -72,7 +72,7 @@ def lockstep(cfg, seconds: float, repeat: int) -> dict:
         for _ in range(repeat):
             r = Bench(cfg, demo(), duration_s=seconds, sim_interface=iface).run()
             rtf.append(r.real_time_factor)
-        out[iface] = {"real_time_factor": statistics.median(rtf), "runs": rtf, "frames": len(r.frames)}
+        out[iface] = {"real_time_factor": statistics.median(rtf), "runs": rtf, "frames": len(r.wire)}
     out["ratio"] = out["lockstep"]["real_time_factor"] / out["virtual"]["real_time_factor"]
     return out
 

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import can
 
+from holocart.bus.lockstep import message
 from holocart.firmware.config import load_robot
 from holocart.firmware.errors import UsageError
 from holocart.firmware.runtime.clock import DEFAULT_SPIN_S, RealClock
@@ -126,18 +127,19 @@ def log_messages(frames, channel: str, epoch: float | None, wall_start: float | 
 
     Lockstep frames carry simulated time from 0; in real time an interface stamps frames with
     the wall clock (virtual, socketcan) or with the run time (lockstep on the wall clock):
-    `wall_start` (the wall clock at t = 0) tells which is which. Copies: received frames are
-    shared and read-only.
+    `wall_start` (the wall clock at t = 0) tells which is which. `frames` are the run's wire
+    (`RunResult.wire`: lockstep frame tuples, each made into a new Message here, or received
+    Messages, copied: they are shared and read-only).
     """
-    for msg in frames:
-        t = msg.timestamp
+    for f in frames:
+        out = message(f, channel) if isinstance(f, tuple) else copy.copy(f)
+        t = out.timestamp
         if wall_start is not None:
             if t > 1e8:        # stamped by the interface with the wall clock
                 t -= wall_start
             base = wall_start if epoch is None else epoch
         else:
             base = 0.0 if epoch is None else epoch
-        out = copy.copy(msg)
         out.timestamp = base + t
         out.channel = channel
         yield out
@@ -204,7 +206,7 @@ def build_summary(cfg, scenario, result, args_seed: int, mode: str) -> dict:
         "wall_s": result.wall_s,
         "real_time_factor": result.real_time_factor,
         "bitrate": cfg.bus.bitrate,
-        "frames": len(result.frames),
+        "frames": len(result.wire),
         "bus_load_mean": bits_mean,
         "bus_load_peak": result.bus_load_peak_pct,
         "overruns": result.overruns,
@@ -225,7 +227,7 @@ def write_outputs(out: Path, cfg, scenario, result, summary: dict, log_name: str
     out.mkdir(parents=True, exist_ok=True)
     channel = "".join(c if c.isprintable() and not c.isspace() else "_" for c in str(channel or cfg.bus.channel))
     with can.Logger(str(out / log_name)) as logger:
-        for msg in log_messages(result.frames, channel, epoch, wall_start):
+        for msg in log_messages(result.wire, channel, epoch, wall_start):
             logger.on_message_received(msg)
     tel = result.telemetry
     names = [w.name for w in cfg.wheels]

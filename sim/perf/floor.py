@@ -9,9 +9,10 @@ the controller drains its bus (feedback, heartbeats, twists, commands), supervis
 integrates odometry (exact arc) and the twist estimate, limits the twist (speed, wheel speed,
 acceleration), inverts it, computes the feed-forward and sends the setpoints and, at their rates,
 its state and odometry; a host plays the scenario's twist stream. Every frame is encoded by the
-same DBC codecs (`message_seq_checked`), sent and received as a `can.Message` through a
-python-can `BusABC` (the lockstep bus, one bus object per node with the bench's acceptance
-filters) and recorded by a wire monitor, as the bench's log is.
+same DBC codecs (`encode_seq_checked`), sent and received through a python-can `BusABC` (the
+lockstep bus, one bus object per node with the bench's acceptance filters) by the calls the
+bench's nodes use on it (`send_data`, `recv_frames`: frame tuples, no can.Message) and recorded
+by a wire monitor, as the bench's log is.
 
 What the floor leaves out is what the robot does not need in a fault-free run: lifecycle tables
 (a state variable each), fault handling beyond the checks themselves, counters, stage timing,
@@ -101,7 +102,7 @@ def _loop(cfg, seconds, scenario, plant, clock, bus) -> dict:  # noqa: C901 - on
     drv_bus = [bus([group_of[i].frame_id, dcmd_c.frame_id, estop_c.frame_id, fb[i].frame_id, hb[i].frame_id])
                for i in range(n)]
     host_bus = bus([st_c.frame_id])
-    log: list[can.Message] = []
+    log: list = []   # frame tuples, as the bench's tap keeps them
     bus().set_monitor(log.append)
 
     # --- rates: everything on the grid of the fastest loop -------------------------------------
@@ -297,16 +298,15 @@ def _loop(cfg, seconds, scenario, plant, clock, bus) -> dict:  # noqa: C901 - on
         if k % div_d == 0:
             for i in range(n):
                 rx_bus = drv_bus[i]
-                while (m := rx_bus.recv(0.0)) is not None:
-                    aid = m.arbitration_id
-                    if aid == group_of[i].frame_id and len(m.data) == 8:
-                        vals = group_of[i].decode_seq(m.data)
+                for _ts, aid, data, *_ in rx_bus.recv_frames(256):
+                    if aid == group_of[i].frame_id and len(data) == 8:
+                        vals = group_of[i].decode_seq(data)
                         spv, tqv = vals[sp_idx[i][0]], vals[sp_idx[i][1]]
                         fed[i] = now
                         if -sp_limit[i] <= spv <= sp_limit[i] and math.isfinite(tqv):
                             cmd_speed[i], cmd_torque[i], cmd_time[i] = spv, tqv, now
-                    elif aid == dcmd_c.frame_id and len(m.data) == dcmd_c.length:
-                        node, command = dcmd_c.decode_seq(m.data)
+                    elif aid == dcmd_c.frame_id and len(data) == dcmd_c.length:
+                        node, command = dcmd_c.decode_seq(data)
                         if node in (all_nodes, cfg.wheels[i].node_id) and command == drv_enable:
                             fed[i] = now
                             if not d_enabled[i]:
@@ -392,22 +392,21 @@ def _loop(cfg, seconds, scenario, plant, clock, bus) -> dict:  # noqa: C901 - on
                 due = now + 1e-12
                 if due >= fb_next[i]:
                     rx_bus = drv_bus[i]
-                    rx_bus.send(fb[i].message_seq_checked(
-                        (count[i], speed[i], i_meas, 1 if d_enabled[i] else 0, 0), now)[0])
+                    rx_bus.send_data(fb[i].frame_id, fb[i].encode_seq_checked(
+                        (count[i], speed[i], i_meas, 1 if d_enabled[i] else 0, 0))[0])
                     fb_next[i] += fb_period
                 if due >= hb_next[i]:
-                    drv_bus[i].send(hb[i].message_seq_checked(
-                        (1 if d_enabled[i] else 0, 0, hb_counter[i], 0, 0), now)[0])
+                    drv_bus[i].send_data(hb[i].frame_id, hb[i].encode_seq_checked(
+                        (1 if d_enabled[i] else 0, 0, hb_counter[i], 0, 0))[0])
                     hb_counter[i] = (hb_counter[i] + 1) % 256
                     hb_next[i] += hb_period
 
         # ---- controller
         if k % div_c == 0:
-            while (m := ctl_bus.recv(0.0)) is not None:
-                aid = m.arbitration_id
+            for _ts, aid, data, *_ in ctl_bus.recv_frames(256):
                 slot = fb_slot.get(aid)
-                if slot is not None and len(m.data) == 8:
-                    pos, spd, _cur, st, er = fb[slot].decode_seq(m.data)
+                if slot is not None and len(data) == 8:
+                    pos, spd, _cur, st, er = fb[slot].decode_seq(data)
                     last_raw = fb_raw[slot]
                     fb_pos[slot] = pos if last_raw is None else fb_pos[slot] + (pos - last_raw + 0x800000) % 0x1000000 - 0x800000
                     fb_raw[slot] = pos
@@ -416,12 +415,12 @@ def _loop(cfg, seconds, scenario, plant, clock, bus) -> dict:  # noqa: C901 - on
                     fb_state[slot], fb_err[slot], fb_time[slot] = st, er, now
                     fb_count[slot] += 1
                 elif aid in hb_slot:
-                    hb[hb_slot[aid]].decode_seq(m.data)
-                elif aid == tw_c.frame_id and len(m.data) == tw_c.length:
-                    vx, vy, wz, fr, tw_seq = tw_c.decode_seq(m.data)
+                    hb[hb_slot[aid]].decode_seq(data)
+                elif aid == tw_c.frame_id and len(data) == tw_c.length:
+                    vx, vy, wz, fr, tw_seq = tw_c.decode_seq(data)
                     tw, tw_field, tw_time = (vx, vy, wz), fr == field_code, now
-                elif aid == cmd_c.frame_id and len(m.data) == cmd_c.length:
-                    if cmd_c.decode_seq(m.data)[0] == enable_code and not active:
+                elif aid == cmd_c.frame_id and len(data) == cmd_c.length:
+                    if cmd_c.decode_seq(data)[0] == enable_code and not active:
                         active, t_active, send_enable = True, now, True
                         cv = (0.0, 0.0, 0.0)
             dt = period_c if last_c is None else now - last_c
@@ -489,32 +488,31 @@ def _loop(cfg, seconds, scenario, plant, clock, bus) -> dict:  # noqa: C901 - on
             else:
                 for i in range(n):
                     tq[i] = 0.0
-            for c in groups:
-                vals = sp_vals[c.frame_id]
-                for j, slot, is_tq in fill[c.frame_id]:
-                    vals[j] = tq[slot] if is_tq else sp[slot]
-                ctl_bus.send(c.message_seq_checked(vals, now)[0])
+            for grp in groups:
+                row = sp_vals[grp.frame_id]
+                for j, slot, is_tq in fill[grp.frame_id]:
+                    row[j] = tq[slot] if is_tq else sp[slot]
+                ctl_bus.send_data(grp.frame_id, grp.encode_seq_checked(row)[0])
             if send_enable:
                 send_enable = False
-                ctl_bus.send(dcmd_c.message_seq_checked((all_nodes, drv_enable), now)[0])
+                ctl_bus.send_data(dcmd_c.frame_id, dcmd_c.encode_seq_checked((all_nodes, drv_enable))[0])
             due = now + 1e-12
             if due >= st_next:
-                ctl_bus.send(st_c.message_seq_checked((1 if active else 0, 1 if saturated else 0, 0, 0, drivers_ok,
-                                                       tw_seq, 0, 0, 0), now)[0])
+                ctl_bus.send_data(st_c.frame_id, st_c.encode_seq_checked((1 if active else 0, 1 if saturated else 0, 0, 0, drivers_ok,
+                                                       tw_seq, 0, 0, 0))[0])
                 st_next += st_period
                 st_counter += 1
             if due >= odo_next:
-                ctl_bus.send(pose_c.message_seq_checked((x, y, psi), now)[0])
-                ctl_bus.send(otw_c.message_seq_checked((ovx, ovy, owz, slip), now)[0])
+                ctl_bus.send_data(pose_c.frame_id, pose_c.encode_seq_checked((x, y, psi))[0])
+                ctl_bus.send_data(otw_c.frame_id, otw_c.encode_seq_checked((ovx, ovy, owz, slip))[0])
                 odo_next += odo_period
 
         # ---- host: ENABLE, then the twist stream
         if k % div_host == 0:
-            while host_bus.recv(0.0) is not None:
-                pass
+            host_bus.recv_frames(1024)
             if not host_started:
                 host_started = True
-                host_bus.send(cmd_c.message_seq_checked((enable_code,), now)[0])
+                host_bus.send_data(cmd_c.frame_id, cmd_c.encode_seq_checked((enable_code,))[0])
             if now + 1e-12 >= next_twist:
                 next_twist += host_period
                 while ph < len(phases) - 1 and now >= phases[ph][2] - 1e-12:
@@ -523,11 +521,11 @@ def _loop(cfg, seconds, scenario, plant, clock, bus) -> dict:  # noqa: C901 - on
                 if now < end - 1e-12 and phase.stream:
                     seq = (seq + 1) & 0xFF
                     fr = field_code if phase.frame == "field" else 1 - field_code
-                    host_bus.send(tw_c.message_seq_checked((*phase.twist, fr, seq), now)[0])
+                    host_bus.send_data(tw_c.frame_id, tw_c.encode_seq_checked((*phase.twist, fr, seq))[0])
     wall = time.perf_counter() - t0
     per_id: dict[int, int] = {}
-    for msg in log:
-        per_id[msg.arbitration_id] = per_id.get(msg.arbitration_id, 0) + 1
+    for frame in log:
+        per_id[frame[1]] = per_id.get(frame[1], 0) + 1
     pos = plant.body.position
     return {"sim_s": ticks * base, "wall_s": wall, "real_time_factor": ticks * base / wall if wall > 0 else math.inf,
             "frames": len(log), "per_id": per_id, "pose": (pos.x, pos.y, plant.body.angle)}
