@@ -146,7 +146,10 @@ def test_perf_measures_and_reports_every_figure_as_json(capsys):
     assert r["codec"]["ours_us_mean"] > 0 and r["codec"]["cantools_us_mean"] > 0
     assert len(r["codec"]["per_message"]) >= 8          # one row per message kind of the DBC
     assert r["plant"]["median_us"] > 0 and r["bus"]["lockstep_new_payload_us"] > 0
-    assert set(r["goals"]) == {"lockstep_50x", "codec_2us", "lockstep_bus_5us", "plant_30us"}
+    assert set(r["goals"]) == {"lockstep_floor_1.3", "lockstep_20x", "codec_2us", "lockstep_bus_5us", "plant_30us"}
+    ls = r["lockstep"]                               # the bench and the floor, side by side
+    assert ls["floor"]["frames"] == ls["lockstep"]["frames"] and ls["floor"]["real_time_factor"] > 0
+    assert ls["floor_ratio"] == pytest.approx(ls["floor"]["runs"][0] / ls["lockstep"]["runs"][0])
 
 
 def test_perf_real_time_runs_robot_controller_and_floor_in_rounds(capsys):

@@ -1,7 +1,8 @@
 """holocart perf: measure this machine: lockstep speed, codec and plant cost, real-time loop timing.
 
-- lockstep: the mecanum4 demo at 1 kHz with every frame through the bus, on the lockstep bus
-  and, in the same invocation, on python-can's `virtual` bus (ratio of the two);
+- lockstep: the mecanum4 demo at 1 kHz with every frame through the bus, on the lockstep bus,
+  beside the floor (sim.perf.floor: the same robot's work, frames and bus written as the plainest
+  loop CPython allows) in interleaved pairs, their ratio; then on python-can's `virtual` bus;
 - codec: our DBC-compiled encode+decode per frame against cantools';
 - bus: send+recv per frame, lockstep vs virtual;
 - plant: one 4-wheel plant step (median, p99);
@@ -15,7 +16,8 @@
   (measured in the README against sleep-and-spin and SCHED_FIFO).
   A shared or virtual machine stalls in bursts, so the three run in --rt-rounds interleaved
   rounds; each figure is the median round, and every round's misses are listed.
-Goals: lockstep >= 50x real time; real time <= 0.1 % missed deadlines, p99 <= 50 us.
+Goals: lockstep within 1.3x of the floor (and >= 20x real time); real time <= 0.1 % missed
+deadlines, p99 <= 50 us.
 """
 
 from __future__ import annotations
@@ -63,16 +65,31 @@ def _cpu_name() -> str:
 
 
 def lockstep(cfg, seconds: float, repeat: int) -> dict:
+    """The bench's lockstep run beside the floor (sim.perf.floor: the same robot's work as one
+    plain loop), in interleaved pairs so both see the same machine; then the bench on python-can's
+    `virtual` bus. The ratio floor / bench is the median of the pairs' ratios."""
     from holocart.sim.bench.bench import Bench
     from holocart.sim.bench.scenario import demo
+    from holocart.sim.perf.floor import run_floor
 
-    out: dict[str, Any] = {}
-    for iface in ("lockstep", "virtual"):
-        rtf = []
-        for _ in range(repeat):
-            r = Bench(cfg, demo(), duration_s=seconds, sim_interface=iface).run()
-            rtf.append(r.real_time_factor)
-        out[iface] = {"real_time_factor": statistics.median(rtf), "runs": rtf, "frames": len(r.wire)}
+    runs: dict[str, list[float]] = {"lockstep": [], "floor": [], "virtual": []}
+    frames: dict[str, int] = {}
+    for _ in range(repeat):
+        f = run_floor(cfg, seconds)
+        runs["floor"].append(f["real_time_factor"])
+        frames["floor"] = f["frames"]
+        r = Bench(cfg, demo(), duration_s=seconds).run()
+        runs["lockstep"].append(r.real_time_factor)
+        frames["lockstep"] = len(r.wire)
+    for _ in range(repeat):
+        r = Bench(cfg, demo(), duration_s=seconds, sim_interface="virtual").run()
+        runs["virtual"].append(r.real_time_factor)
+        frames["virtual"] = len(r.wire)
+    out: dict[str, Any] = {k: {"real_time_factor": statistics.median(v), "runs": v, "frames": frames[k]}
+                           for k, v in runs.items()}
+    pairs = [f / b for f, b in zip(runs["floor"], runs["lockstep"])]
+    out["floor_ratio"] = statistics.median(pairs)
+    out["floor_ratio_runs"] = pairs
     out["ratio"] = out["lockstep"]["real_time_factor"] / out["virtual"]["real_time_factor"]
     return out
 
@@ -182,7 +199,8 @@ def measure(args) -> dict:
             runs = sorted((r[key] for r in rounds), key=lambda f: f["missed_pct"])
             res[key] = runs[(len(runs) - 1) // 2]
         res["realtime_rounds"] = [{k: r[k]["missed_pct"] for k in r} for r in rounds]
-    g = res["goals"] = {"lockstep_50x": res["lockstep"]["lockstep"]["real_time_factor"] >= 50.0,
+    g = res["goals"] = {"lockstep_floor_1.3": res["lockstep"]["floor_ratio"] <= 1.3,
+                        "lockstep_20x": res["lockstep"]["lockstep"]["real_time_factor"] >= 20.0,
                         "codec_2us": res["codec"]["ours_us_mean"] <= 2.0,
                         "lockstep_bus_5us": res["bus"]["lockstep_new_payload_us"] <= 5.0,
                         "plant_30us": res["plant"]["median_us"] <= 30.0}
@@ -199,7 +217,10 @@ def format_results(r: dict) -> str:
     lines = [f"machine: {m['processor']}, {m['cpus']} cpus, Python {m['python']}", "",
              f"{'measure':<46} {'value':>14}  {'goal':>10}  met",
              f"{'lockstep real-time factor (lockstep bus)':<46} {ls['lockstep']['real_time_factor']:>13.1f}x  "
-             f"{'>= 50x':>10}  {ok('lockstep_50x')}",
+             f"{'>= 20x':>10}  {ok('lockstep_20x')}",
+             f"{'the floor (same work as one plain loop)':<46} {ls['floor']['real_time_factor']:>13.1f}x",
+             f"{'ratio floor / lockstep (median of pairs)':<46} {ls['floor_ratio']:>13.2f}x  "
+             f"{'<= 1.3x':>10}  {ok('lockstep_floor_1.3')}",
              f"{'same run on python-can virtual':<46} {ls['virtual']['real_time_factor']:>13.1f}x",
              f"{'ratio lockstep / virtual':<46} {ls['ratio']:>13.2f}x",
              f"{'codec encode+decode, ours (mean of kinds)':<46} {r['codec']['ours_us_mean']:>11.2f} µs  "
