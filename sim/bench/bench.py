@@ -42,6 +42,16 @@ LOAD_WINDOW_S = 0.1
 BUS_FAULTS = ("drop", "delay", "duplicate", "corrupt", "bus_off")
 
 
+def _plant_period(step_s: float, reader_period_s: float) -> float:
+    """The plant task's period in lockstep: the period of its fastest reader when that is a whole
+    number of plant steps (advance() then takes exactly the steps a task of step_s would have
+    taken by each instant it is read), else the plant step itself."""
+    k = round(reader_period_s / step_s)
+    if k >= 1 and abs(k * step_s - reader_period_s) <= 1e-12:
+        return reader_period_s
+    return step_s
+
+
 class WireTap:
     """Every frame on the bus, as seen by a passive listener: the log and the load figures.
 
@@ -370,18 +380,23 @@ class Bench:
         # the deadline, so its lateness measures the clock, not the work queued in front of it;
         # plant and drivers follow it in the same wake-up (every distinct instant costs a sleep
         # and a spin), the plant stepping up to the drivers' instant in its fixed steps.
+        #
+        # Lockstep runs each rate group as one dispatch (every dispatch costs the scheduler a heap
+        # pop and push): the plant at the fastest rate that reads it, stepping up to it in its
+        # fixed steps (the same steps at the same instants as a task of its own step), the
+        # drivers as one task, the events and the telemetry as one. Same order, same frames.
         c_period = 1.0 / cfg.controller.loop_rate_hz
         d_period = 1.0 / cfg.drivers.loop_rate_hz
         n = len(self.drivers)
+        self._driver_tasks = list(self.drivers)
         if self.realtime:
             sched.add_node(self.controller, c_period)
             sched.add("plant", max(cfg.plant.step_s, d_period), self.plant.advance)
+            for i in range(n):
+                sched.add(f"driver{i}", d_period, self._driver_tick(i))
         else:
-            sched.add("plant", cfg.plant.step_s, self.plant.advance)
-        self._driver_tasks = list(self.drivers)
-        for i in range(n):
-            sched.add(f"driver{i}", d_period, self._driver_tick(i))
-        if not self.realtime:
+            sched.add("plant", _plant_period(cfg.plant.step_s, min(c_period, d_period)), self.plant.advance)
+            sched.add("drivers", d_period, self._drivers_tick())
             sched.add_node(self.controller, c_period)
         sched.add("host", 1.0 / cfg.bus.protocol.command_rate_hz / 4, self.host.tick)
         pending = sorted(enumerate(self.scenario.events), key=lambda e: (e[1].at_s, e[0]))
@@ -414,9 +429,17 @@ class Bench:
                         self._inject(s[3])
                         s[0] += s[1]
 
-        sched.add("events", c_period, events)
         self._init_telemetry()
-        sched.add("telemetry", c_period, self._sample)
+        if self.realtime:
+            sched.add("events", c_period, events)
+            sched.add("telemetry", c_period, self._sample)
+        else:
+            sample = self._sample
+
+            def observers(now: float) -> None:
+                events(now)
+                sample(now)
+            sched.add("observers", c_period, observers)
         if progress is not None:
             sched.add("progress", 0.1, lambda now: progress(now, self.duration_s))
         return sched
@@ -431,6 +454,20 @@ class Bench:
             d = tasks[i]
             d.poll(now)
             d.tick(now)
+        return tick
+
+    def _drivers_tick(self):
+        """Every driver's poll and tick, in slot order, as one task (lockstep)."""
+        silent = self.silent            # both mutated in place by the events
+        tasks = self._driver_tasks
+        slots = range(len(tasks))
+
+        def tick(now: float) -> None:
+            for i in slots:
+                if i not in silent:
+                    d = tasks[i]
+                    d.poll(now)
+                    d.tick(now)
         return tick
 
     # --- telemetry -----------------------------------------------------------------------------
