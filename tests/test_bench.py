@@ -149,3 +149,21 @@ def test_the_host_survives_a_broken_interface_and_bad_state_frames(cfg):
     host.tick(0.005)
     assert host.controller_state == "ACTIVE" and host.rx_frames == 3
     bus.shutdown()
+
+
+def test_telemetry_at_a_lower_rate_is_every_kth_sample_and_the_wire_is_unchanged(cfg):
+    full = Bench(cfg, SHORT).run()
+    quarter = Bench(cfg, SHORT, telemetry_hz=cfg.controller.loop_rate_hz / 4).run()
+    assert [(f[0], f[1], f[2]) for f in quarter.wire] == [(f[0], f[1], f[2]) for f in full.wire]
+    t_full, t_q = full.telemetry["t"], quarter.telemetry["t"]
+    assert len(t_full) == 401 and len(t_q) == 101          # 0 .. 0.4 s every 1 ms / every 4 ms
+    for key, col in quarter.telemetry.items():
+        assert (col == full.telemetry[key][::4]).all(), key
+
+
+def test_lockstep_runs_a_rate_group_as_one_task_and_the_plant_in_its_own_steps(cfg):
+    b = Bench(cfg, SHORT)
+    b.run()
+    assert [t.name for t in b.sched.tasks] == ["plant", "drivers", "controller", "host", "observers"]
+    assert b.sched.task("plant").period_s == pytest.approx(1e-3)    # two 0.5 ms steps per read
+    assert b.plant.time == pytest.approx(0.4, abs=1e-12) and b.plant._steps == 800

@@ -121,6 +121,13 @@ def test_lengths_of_time_are_finite_and_bounded_before_anything_runs(tmp_path, c
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("hz", ["0", "-250", "nan", "inf", "300", "2000"])
+def test_telemetry_rate_divides_the_controller_rate_before_anything_runs(tmp_path, capsys, hz):
+    refused(capsys, "run", MECANUM, "--telemetry-hz", hz, "--out", tmp_path / "o",
+            contains=f"--telemetry-hz: {float(hz):g} Hz is not the controller's 1000 Hz divided by a whole number")
+    assert not (tmp_path / "o").exists()
+
+
 # --- twist --rate ---------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("rate", ["inf", "-inf", "nan", "0", "-5", "1e7", "7408"])

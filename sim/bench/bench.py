@@ -42,6 +42,17 @@ LOAD_WINDOW_S = 0.1
 BUS_FAULTS = ("drop", "delay", "duplicate", "corrupt", "bus_off")
 
 
+def telemetry_every(controller_hz: float, telemetry_hz: float | None) -> int:
+    """Controller ticks per telemetry sample for a telemetry rate (None: 1, every tick)."""
+    if telemetry_hz is None:
+        return 1
+    k = controller_hz / telemetry_hz if telemetry_hz > 0 and math.isfinite(telemetry_hz) else 0.0
+    if k < 1.0 - 1e-9 or abs(k - round(k)) > 1e-9:
+        raise ValueError(f"{telemetry_hz:g} Hz is not the controller's {controller_hz:g} Hz divided "
+                         f"by a whole number")
+    return int(round(k))
+
+
 def _plant_period(step_s: float, reader_period_s: float) -> float:
     """The plant task's period in lockstep: the period of its fastest reader when that is a whole
     number of plant steps (advance() then takes exactly the steps a task of step_s would have
@@ -163,7 +174,7 @@ class Bench:
     def __init__(self, cfg: RobotConfig, scenario: Scenario, *, realtime: bool = False,
                  bus_spec: str | None = None, seed: int = 0, duration_s: float | None = None,
                  spin_s: float | None = None, sim_interface: str = "lockstep",
-                 rt: RealtimeOptions | None = None, clock=None):
+                 rt: RealtimeOptions | None = None, clock=None, telemetry_hz: float | None = None):
         """sim_interface: the python-can interface of a lockstep (simulated-time) run: the
         lockstep bus (default; wire time and arbitration modelled), or "virtual" to measure
         python-can's own in-process bus (frames arrive at once, no wire model).
@@ -174,8 +185,16 @@ class Bench:
 
         clock: the clock of a real-time run (default: a RealClock). A test gives a SimClock whose
         tasks advance it to play a machine of known speed: the real-time schedule's logic (order,
-        every slot run or skipped) is then checked exactly, whatever this machine's speed."""
+        every slot run or skipped) is then checked exactly, whatever this machine's speed.
+
+        telemetry_hz: how often the telemetry is sampled (default: every controller tick, the full
+        rate); a whole fraction of the controller's rate (1000 Hz: 500, 250, 100, ...). The bus,
+        and so the bus log, does not depend on it."""
         self.cfg = cfg
+        try:
+            self.telemetry_every = telemetry_every(cfg.controller.loop_rate_hz, telemetry_hz)
+        except ValueError as exc:
+            raise ConfigError(f"telemetry rate: {exc}") from None
         self.scenario = scenario
         for ev in scenario.events:  # fail before opening anything, not at the event's time
             if ev.wheel is not None:
@@ -430,15 +449,14 @@ class Bench:
                         s[0] += s[1]
 
         self._init_telemetry()
+        telemetry = self._telemetry_task()
         if self.realtime:
             sched.add("events", c_period, events)
-            sched.add("telemetry", c_period, self._sample)
+            sched.add("telemetry", c_period, telemetry)
         else:
-            sample = self._sample
-
             def observers(now: float) -> None:
                 events(now)
-                sample(now)
+                telemetry(now)
             sched.add("observers", c_period, observers)
         if progress is not None:
             sched.add("progress", 0.1, lambda now: progress(now, self.duration_s))
@@ -484,6 +502,22 @@ class Bench:
         self._rows: list[tuple] = []
         self._wheel_rows: list[tuple] = []
         self._n = len(self.cfg.wheels)
+
+    def _telemetry_task(self):
+        """Every controller tick: the tap books the frames (the load figures do not depend on the
+        telemetry rate), and every `telemetry_every`-th tick a sample is taken."""
+        every = self.telemetry_every
+        if every == 1:
+            return self._sample
+        sample, drain = self._sample, self.tap.drain
+        ticks = itertools.count()
+
+        def telemetry(now: float) -> None:
+            if next(ticks) % every == 0:
+                sample(now)
+            else:
+                drain(now)
+        return telemetry
 
     def _sample(self, now: float) -> None:
         tap = self.tap

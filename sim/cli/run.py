@@ -51,6 +51,9 @@ def add_arguments(p) -> None:
                         "(2024-05-01T12:00:00Z) or 'now' (default: 2000-01-01T00:00:00Z in lockstep, "
                         "the wall clock in real time)")
     p.add_argument("--no-plot", action="store_true", help="skip report.png")
+    p.add_argument("--telemetry-hz", type=float, metavar="HZ",
+                   help="sample the telemetry at HZ, the controller's rate divided by a whole number "
+                        "(default: every controller tick); the bus log does not change")
     rt_args.add_arguments(p)
 
 
@@ -291,6 +294,12 @@ def run(args) -> int:
     scenario = load_scenario(args.scenario, cfg, warnings) if args.scenario else demo()
     # every argument is checked before anything is opened or run
     rt_args.check_seconds(args.duration, "--duration")
+    if args.telemetry_hz is not None:
+        from holocart.sim.bench.bench import telemetry_every
+        try:
+            telemetry_every(cfg.controller.loop_rate_hz, args.telemetry_hz)
+        except ValueError as exc:
+            raise UsageError(f"--telemetry-hz: {exc}") from None
     if args.bus is not None and not args.realtime:
         raise UsageError(f"--bus {args.bus}: only with --realtime (a lockstep run uses its own simulated bus)")
     channel = cfg.bus.channel
@@ -307,7 +316,7 @@ def run(args) -> int:
     out = Path(args.out) if args.out else Path("runs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     prepare_out(out, (log_name, *OUTPUTS))
     bench = Bench(cfg, scenario, realtime=args.realtime, bus_spec=args.bus, seed=args.seed,
-                  duration_s=args.duration, spin_s=spin, rt=rt, clock=clock)
+                  duration_s=args.duration, spin_s=spin, rt=rt, clock=clock, telemetry_hz=args.telemetry_hz)
     mode = "real time" if args.realtime else "lockstep"
     print(f"holocart run: {cfg.name}, scenario {scenario.name}, {bench.duration_s:g} s, {mode}"
           + (f" on {args.bus}" if args.bus else ""), flush=True)

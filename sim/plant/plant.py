@@ -455,7 +455,31 @@ class Plant:
             bear = self.bearing
             inv_j = self._inv_j
             for i, m in enumerate(self.motors):
-                o = om[i] + m.drive(om[i]) * dt * inv_j[i]
+                # DCMotor.drive(om[i]), inline (the substep's hottest call): the current the
+                # supply and the back-EMF let through, and its torque
+                o = om[i]
+                if m.powered:
+                    cur = m.i_cmd
+                    lim = m.i_limit
+                    if cur > lim:
+                        cur = lim
+                    elif cur < -lim:
+                        cur = -lim
+                    emf = m.k_emf * o
+                    r = m.r_ohm
+                    hi = (m.v_supply - emf) / r
+                    if cur > hi:
+                        cur = hi
+                    else:
+                        lo = (-m.v_supply - emf) / r
+                        if cur < lo:
+                            cur = lo
+                    m.current = cur
+                    tq = m.torque = m.k_torque * cur
+                    o += tq * dt * inv_j[i]
+                else:
+                    m.current = m.torque = 0.0
+                    o += 0.0            # (as drive()'s zero torque would: -0.0 becomes 0.0)
                 stop = (loads[i] * roll + bear) * dt * inv_j[i]
                 if o > stop:
                     o -= stop
