@@ -27,6 +27,8 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
+import numpy as np
+
 CRC15_POLY = 0x4599
 _CRC_MASK = 0x7FFF
 
@@ -102,19 +104,25 @@ _STUFF8 = _STUFF[8]
 
 
 def _stuff16_table() -> bytes:
-    """_STUFF16[s << 16 | w]: the 8-bit table composed with itself, for 16-bit chunks."""
-    t8 = _STUFF8
-    out = bytearray()
-    for s in range(10):
-        for hi in range(256):
-            e = t8[s << 8 | hi]
-            ns, add = e & 15, e & ~15
-            out += bytes(add + x for x in t8[ns << 8:(ns << 8) + 256])
-    return bytes(out)
+    """_STUFF16[s << 16 | w]: the 8-bit table composed with itself, for 16-bit chunks (built
+    with numpy: 655 360 entries, a fifth of a second in plain Python at every import)."""
+    t8 = np.array(_STUFF8, dtype=np.uint8).reshape(10, 256)   # [state, byte] -> count << 4 | state
+    # the high byte from state s, then the low byte from the state it leaves: counts add up
+    out = (t8 & 0xF0)[:, :, None] + t8[t8 & 15, :]
+    return out.astype(np.uint8).tobytes()
+
+
+def _crc16_table() -> list[int]:
+    """_CRC16[w]: CRC-15 of the 16 bits w from 0, the byte table applied twice (numpy)."""
+    t = np.array(_CRC_TABLE, dtype=np.int64)
+    w = np.arange(1 << 16, dtype=np.int64)
+    c = t[w >> 8]                                         # the high byte, from crc 0
+    c = ((c << 8) & _CRC_MASK) ^ t[((c >> 7) ^ (w & 0xFF)) & 0xFF]
+    return c.tolist()
 
 
 _STUFF16 = _stuff16_table()
-_CRC16 = [crc15(bytes((w >> 8, w & 0xFF))) for w in range(1 << 16)]  # processing 16 bits from 0
+_CRC16 = _crc16_table()  # processing 16 bits from 0
 _IDLE = 1 * 5 + 0  # "one recessive bit seen": SOF (dominant) then starts a fresh run
 
 

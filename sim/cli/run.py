@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 
 from holocart.bus.lockstep import message
 from holocart.firmware.config import load_robot
@@ -234,19 +235,32 @@ def write_outputs(out: Path, cfg, scenario, result, summary: dict, log_name: str
             logger.on_message_received(msg)
     tel = result.telemetry
     names = [w.name for w in cfg.wheels]
-    with open(out / "telemetry.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        scalar = [k for k, v in tel.items() if v.ndim == 1]
-        vector = [k for k, v in tel.items() if v.ndim == 2]
-        w.writerow(scalar + [f"{k}.{n}" for k in vector for n in names])
-        for i in range(len(tel["t"])):
-            w.writerow([f"{tel[k][i]:.9g}" for k in scalar] + [f"{tel[k][i, j]:.9g}" for k in vector
-                                                             for j in range(len(names))])
+    write_telemetry_csv(out / "telemetry.csv", tel, names)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     if plot and len(tel["t"]):
         from holocart.sim.bench.report import draw
 
         draw(path=out / "report.png", **report_inputs(cfg, scenario, result, summary))
+
+
+def write_telemetry_csv(path: Path, tel: dict, names: list[str]) -> None:
+    """telemetry.csv: a header, then one row per sample, every value as %.9g; the columns as one
+    table, written a row string at a time (not a value at a time)."""
+    scalar = [k for k, v in tel.items() if v.ndim == 1]
+    vector = [k for k, v in tel.items() if v.ndim == 2]
+    header = scalar + [f"{k}.{n}" for k in vector for n in names]
+    rows = len(tel["t"])
+    table = np.empty((rows, len(header)))
+    for j, k in enumerate(scalar):
+        table[:, j] = tel[k]
+    j = len(scalar)
+    for k in vector:
+        table[:, j:j + len(names)] = tel[k]
+        j += len(names)
+    line = ",".join(["%.9g"] * len(header)) + "\r\n"   # (the csv module's line ending)
+    with open(path, "w", newline="") as f:
+        csv.writer(f).writerow(header)
+        f.writelines([line % tuple(r) for r in table.tolist()])
 
 
 def report_inputs(cfg, scenario, result, summary: dict) -> dict:
