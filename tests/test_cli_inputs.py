@@ -114,6 +114,7 @@ def test_node_commands_refuse_the_lockstep_bus(capsys, command):
     (["perf", "--sim-seconds", "0"], "--sim-seconds: must be > 0"),
     (["perf", "--repeat", "0"], "--repeat: must be >= 1"),
     (["perf", "--rt-seconds", "inf"], "--rt-seconds: must be >= 0 and at most 3600 s"),
+    (["perf", "--scale-seconds", "-1"], "--scale-seconds: must be >= 0 and at most 3600 s"),
 ])
 def test_lengths_of_time_are_finite_and_bounded_before_anything_runs(tmp_path, capsys, argv, message):
     extra = ["--out", tmp_path / "o"] if argv[0] == "run" else []

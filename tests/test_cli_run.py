@@ -139,8 +139,13 @@ def test_a_realtime_run_paces_to_the_wall_clock(tmp_path, bus):
 
 
 def test_perf_measures_and_reports_every_figure_as_json(capsys):
-    assert main(["perf", "--sim-seconds", "0.2", "--repeat", "1", "--rt-seconds", "0", "--json"]) == 0
+    assert main(["perf", "--sim-seconds", "0.2", "--repeat", "1", "--rt-seconds", "0", "--scale-seconds", "0.05",
+                 "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
+    cells = {(row["robot"], row["wheels"], row["rate_hz"]) for row in r["scaling"]}
+    assert cells == {(robot, n, hz) for robot, n in (("kiwi3", 3), ("mecanum4", 4), ("hex6", 6))
+                     for hz in (250, 500, 1000)}
+    assert all(row["bench_us_per_ms"] > 0 and row["floor_us_per_ms"] > 0 for row in r["scaling"])
     assert r["lockstep"]["lockstep"]["real_time_factor"] > 0 and r["lockstep"]["virtual"]["real_time_factor"] > 0
     assert r["lockstep"]["lockstep"]["frames"] > 500
     assert r["codec"]["ours_us_mean"] > 0 and r["codec"]["cantools_us_mean"] > 0
@@ -154,7 +159,7 @@ def test_perf_measures_and_reports_every_figure_as_json(capsys):
 
 def test_perf_real_time_runs_robot_controller_and_floor_in_rounds(capsys):
     assert main(["perf", "--sim-seconds", "0.1", "--repeat", "1", "--rt-seconds", "0.3", "--rt-rounds", "2",
-                 "--rt-priority", "0", "--json"]) == 0
+                 "--rt-priority", "0", "--scale-seconds", "0", "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     assert len(r["realtime_rounds"]) == 2
     for key in ("realtime", "realtime_controller_alone", "realtime_machine_floor"):
@@ -165,7 +170,7 @@ def test_perf_real_time_runs_robot_controller_and_floor_in_rounds(capsys):
         assert f["policy"]["priority"] == 0 and f["policy"]["gc_frozen"]
     assert {"realtime_missed_0.1pct", "realtime_p99_50us"} <= set(r["goals"])
     assert main(["perf", "--sim-seconds", "0.1", "--repeat", "1", "--rt-seconds", "0.2", "--rt-rounds", "1",
-                 "--rt-priority", "0"]) == 0
+                 "--rt-priority", "0", "--scale-seconds", "0"]) == 0
     table = capsys.readouterr().out
     assert "machine floor (empty task, same clock)" in table and "missed % per round" in table
     assert "host policy: normal scheduler" in table

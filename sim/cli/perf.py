@@ -44,6 +44,8 @@ def add_arguments(p) -> None:
     p.add_argument("--repeat", type=int, default=3, help="lockstep runs per bus (the median is reported)")
     p.add_argument("--rt-seconds", type=float, default=10.0, help="length of each real-time run (0 skips them)")
     p.add_argument("--rt-rounds", type=int, default=3, help="interleaved rounds of the real-time runs (median reported)")
+    p.add_argument("--scale-seconds", type=float, default=1.0,
+                   help="simulated seconds per cell of the scaling table (0 skips it)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     rt_args.add_arguments(p, lock_default=True, poll_default=True, stall_option=False,
                           cpu_help=" (default: the last CPU this process may use)")
@@ -92,6 +94,36 @@ def lockstep(cfg, seconds: float, repeat: int) -> dict:
     out["floor_ratio_runs"] = pairs
     out["ratio"] = out["lockstep"]["real_time_factor"] / out["virtual"]["real_time_factor"]
     return out
+
+
+SCALE_ROBOTS = ("kiwi3", "mecanum4", "hex6")
+SCALE_RATES_HZ = (250, 500, 1000)
+
+
+def scaling(seconds: float) -> list[dict]:
+    """Cost per simulated ms of the lockstep demo, bench and floor, by wheel count (kiwi3,
+    mecanum4, hex6) and loop rate (controller and drivers both at 250, 500, 1000 Hz); the CPU
+    time of this thread, so other load on the machine inflates it less than wall time."""
+    from holocart.sim.bench.bench import Bench
+    from holocart.sim.bench.scenario import demo
+    from holocart.sim.perf.floor import run_floor
+
+    rows = []
+    for robot in SCALE_ROBOTS:
+        for hz in SCALE_RATES_HZ:
+            cfg = load_robot(CONFIG.with_name(f"{robot}.yaml"),
+                             [f"controller.loop_rate_hz={hz}", f"drivers.loop_rate_hz={hz}"])
+            c0 = time.thread_time()
+            run_floor(cfg, seconds)
+            c1 = time.thread_time()
+            bench = Bench(cfg, demo(), duration_s=seconds)
+            c2 = time.thread_time()
+            bench.run()
+            c3 = time.thread_time()
+            ms = seconds * 1e3
+            rows.append({"robot": robot, "wheels": len(cfg.wheels), "rate_hz": hz,
+                         "bench_us_per_ms": (c3 - c2) * 1e6 / ms, "floor_us_per_ms": (c1 - c0) * 1e6 / ms})
+    return rows
 
 
 def _loop_figures(stats: dict, seconds: float, wall: float, cpu: float) -> dict:
@@ -182,6 +214,7 @@ def measure(args) -> dict:
         raise UsageError(f"--repeat: must be >= 1, got {args.repeat}")
     rt_args.check_seconds(args.sim_seconds, "--sim-seconds", most=3600.0)
     rt_args.check_seconds(args.rt_seconds, "--rt-seconds", zero=True, most=3600.0)
+    rt_args.check_seconds(args.scale_seconds, "--scale-seconds", zero=True, most=3600.0)
     res: dict[str, Any] = {"machine": machine(), "config": cfg.name}
     res["lockstep"] = lockstep(cfg, args.sim_seconds, max(1, args.repeat))
     rows = codec_bench()
@@ -190,6 +223,8 @@ def measure(args) -> dict:
                     "cantools_us_mean": statistics.mean(r["cantools_us"] for r in rows)}
     res["bus"] = bus_bench()
     res["plant"] = bench_plant_step(args.config, 20000)
+    if args.scale_seconds > 0:
+        res["scaling"] = scaling(args.scale_seconds)
     if args.rt_seconds > 0:
         rounds = [{"realtime": realtime(cfg, args.rt_seconds, dataclasses.replace(rt, collect=False), spin),
                    "realtime_controller_alone": controller_alone(cfg, args.rt_seconds, rt, spin),
@@ -231,6 +266,17 @@ def format_results(r: dict) -> str:
              f"{'bus send+recv, virtual':<46} {r['bus']['virtual_us']:>11.2f} µs",
              f"{'plant step, 4 wheels, median / p99':<46} {r['plant']['median_us']:>6.1f} / {r['plant']['p99_us']:>4.1f} µs"
              f"  {'<= 30 µs':>10}  {ok('plant_30us')}"]
+    if "scaling" in r:
+        rates = sorted({row["rate_hz"] for row in r["scaling"]})
+        lines += ["", "CPU µs per simulated ms, lockstep demo (floor in brackets), by loop rate:",
+                  f"{'robot':<20}" + "".join(f"{format(hz, 'g') + ' Hz':>14}" for hz in rates)]
+        for robot in dict.fromkeys(row["robot"] for row in r["scaling"]):
+            cells = {row["rate_hz"]: row for row in r["scaling"] if row["robot"] == robot}
+            wheels = next(iter(cells.values()))["wheels"]
+            lines.append(f"{robot + ' (' + str(wheels) + ' wheels)':<20}" + "".join(
+                f"{cells[hz]['bench_us_per_ms']:.0f} ({cells[hz]['floor_us_per_ms']:.0f})".rjust(14)
+                for hz in rates))
+        lines.append("")
     if "realtime" in r:
         rt = r["realtime"]
         lines += [f"{'real time ' + str(rt['seconds']) + ' s at ' + format(rt['controller_rate_hz'], 'g') + ' Hz: missed deadlines':<46} "
