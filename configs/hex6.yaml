@@ -20,3 +20,7 @@ controller:
   # would be 85 % of 1 Mbit/s, so this robot's loop runs at 500 Hz (61 %)
   loop_rate_hz: 500
   max_wheel_speed_rad_s: 30.0
+drivers:
+  loop_rate_hz: 1000            # the driver loop, and how often the plant is read (500 Hz: 0.71 mm off over the demo)
+plant:
+  step_s: 0.001                 # <= the driver period; over the demo 0.31 mm from a 0.125 ms step (0.5 ms: 0.13)

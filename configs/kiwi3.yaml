@@ -16,3 +16,7 @@ controller:
   max_wheel_speed_rad_s: 40.0
   max_linear_speed_m_s: 1.0
   max_angular_speed_rad_s: 5.0
+drivers:
+  loop_rate_hz: 1000            # the driver loop, and how often the plant is read (500 Hz: 0.76 mm off over the demo)
+plant:
+  step_s: 0.001                 # <= the driver period; over the demo 0.30 mm from a 0.125 ms step (0.5 ms: 0.13)

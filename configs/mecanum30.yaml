@@ -13,9 +13,12 @@ wheels:
 controller:
   max_linear_speed_m_s: 0.8
 drivers:
+  loop_rate_hz: 1000            # the driver loop, and how often the plant is read (500 Hz: 1.5 mm off over the demo)
   # Sideways the 30 deg rollers need 11.5 rad/s of wheel per m/s (45 deg: 20), so each wheel's
   # velocity loop carries ~3.5x the chassis inertia of mecanum4's: with mecanum4's kp 0.5 that
   # sideways mode is underdamped (zeta ~0.6 with three wheels driving) and, after a fault, rings
   # back into a second creep. kp 0.6 damps it (driver_silent: at rest 708 ms after the fault
   # instead of 1057 ms); ki stays 5.
   velocity_kp_nm_s_per_rad: 0.6
+plant:
+  step_s: 0.001                 # <= the driver period; over the demo 0.30 mm from a 0.125 ms step (0.5 ms: 0.13)

@@ -47,7 +47,7 @@ controller:
   state_rate_hz: 10
 
 drivers:
-  loop_rate_hz: 1000
+  loop_rate_hz: 1000            # at 500 Hz the demo drifts 0.9 mm from the fine-step reference
   velocity_kp_nm_s_per_rad: 0.5 
   velocity_ki_nm_per_rad: 5.0
   speed_filter_hz: 150          # first-order filter on the windowed encoder speed
@@ -80,7 +80,7 @@ plant:
   friction_mu: 0.8
   rolling_resistance_m: 0.0005  # eta of thesis eq. 3.14, a length
   bearing_friction_nm: 0.002
-  step_s: 0.0005
+  step_s: 0.001                 # <= the driver period; over the demo 0.30 mm from a 0.125 ms step (0.5 ms: 0.13)
   friction_iterations: 4
   load_transfer: false
   encoder_noise_counts: 0.0

@@ -350,7 +350,7 @@ class PlantConfig(ConfigModel):
     friction_mu: Friction = 0.8
     rolling_resistance_m: Annotated[float, Field(ge=0.0, le=0.1)] = 0.0005
     bearing_friction_nm: Annotated[float, Field(ge=0.0, le=100.0)] = 0.002
-    step_s: Annotated[float, Field(ge=MIN_PLANT_STEP_S, le=0.01)] = 0.0005
+    step_s: Annotated[float, Field(ge=MIN_PLANT_STEP_S, le=0.01)] = 0.001   # <= the driver period (checked)
     friction_iterations: Annotated[int, Field(ge=1, le=100)] = 4
     load_transfer: bool = False
     encoder_noise_counts: Annotated[float, Field(ge=0.0, le=1000.0)] = 0.0

@@ -10,6 +10,7 @@ from holocart.firmware.runtime.clock import SimClock
 from holocart.firmware.config import load_robot
 from holocart.sim.bench.bench import Bench
 from holocart.sim.bench.scenario import Scenario
+from holocart.sim.plant.plant import with_plant
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -162,8 +163,13 @@ def test_telemetry_at_a_lower_rate_is_every_kth_sample_and_the_wire_is_unchanged
 
 
 def test_lockstep_runs_a_rate_group_as_one_task_and_the_plant_in_its_own_steps(cfg):
-    b = Bench(cfg, SHORT)
+    fine = with_plant(cfg, step_s=0.0005)       # two plant steps per driver tick
+    b = Bench(fine, SHORT)
     b.run()
     assert [t.name for t in b.sched.tasks] == ["plant", "drivers", "controller", "host", "observers"]
-    assert b.sched.task("plant").period_s == pytest.approx(1e-3)    # two 0.5 ms steps per read
+    assert b.sched.task("plant").period_s == pytest.approx(1e-3)    # read every 1 ms: one task
     assert b.plant.time == pytest.approx(0.4, abs=1e-12) and b.plant._steps == 800
+    odd = with_plant(cfg, step_s=0.0003)        # not a whole number of steps per read: its own task
+    b = Bench(odd, SHORT)
+    b.run()
+    assert b.sched.task("plant").period_s == pytest.approx(0.0003)
