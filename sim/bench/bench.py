@@ -498,7 +498,8 @@ class Bench:
     WHEEL_COLUMNS = ("setpoints", "measured_wheel_speeds", "true_wheel_speeds", "wheel_slip", "currents")
 
     def _init_telemetry(self) -> None:
-        # one tuple per sample (cheaper than a list per column); columns are cut out at the end
+        # one flat tuple per sample (cheaper than a list per column, and than nested tuples for
+        # numpy); columns are cut out at the end
         self._rows: list[tuple] = []
         self._wheel_rows: list[tuple] = []
         self._n = len(self.cfg.wheels)
@@ -529,14 +530,14 @@ class Bench:
         cvx, cvy, cwz = c.cmd_twist
         self._rows.append((now, x, y, heading, vx, vy, wz, ox, oy, oh, tvx, tvy, twz, cvx, cvy, cwz,
                            c.slip_residual, c.state, c.saturation_events, tap.load_pct(now)))
-        self._wheel_rows.append((c.wheel_setpoints, c.wheel_speeds, speeds, slip, currents))
+        self._wheel_rows.append(c.wheel_setpoints + c.wheel_speeds + speeds + slip + currents)
 
     def _telemetry(self) -> dict[str, np.ndarray]:
         """The samples as columns: a float array per scalar column, (T, N) per wheel column."""
         if not self._rows:
             return {k: np.asarray([], dtype=float) for k in self.SCALAR_COLUMNS + self.WHEEL_COLUMNS}
         rows = np.array(self._rows, dtype=float)                # (T, scalar columns)
-        wheels = np.array(self._wheel_rows, dtype=float)        # (T, wheel columns, N)
+        wheels = np.array(self._wheel_rows, dtype=float).reshape(len(self._wheel_rows), -1, self._n)  # (T, wheel columns, N)
         tel = {k: np.ascontiguousarray(rows[:, j]) for j, k in enumerate(self.SCALAR_COLUMNS)}
         tel.update({k: np.ascontiguousarray(wheels[:, j, :]) for j, k in enumerate(self.WHEEL_COLUMNS)})
         return tel
