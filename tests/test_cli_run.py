@@ -155,6 +155,8 @@ def test_perf_measures_and_reports_every_figure_as_json(capsys):
     ls = r["lockstep"]                               # the bench and the floor, side by side
     assert ls["floor"]["frames"] == ls["lockstep"]["frames"] and ls["floor"]["real_time_factor"] > 0
     assert ls["floor_ratio"] == pytest.approx(ls["floor"]["runs"][0] / ls["lockstep"]["runs"][0])
+    assert ls["floor_ratio_cpu"] == pytest.approx(ls["lockstep"]["cpu_runs"][0] / ls["floor"]["cpu_runs"][0])
+    assert r["goals"]["lockstep_floor_1.3"] == (ls["floor_ratio_cpu"] <= 1.3)
 
 
 def test_perf_real_time_runs_robot_controller_and_floor_in_rounds(capsys):
