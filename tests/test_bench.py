@@ -173,3 +173,19 @@ def test_lockstep_runs_a_rate_group_as_one_task_and_the_plant_in_its_own_steps(c
     b = Bench(odd, SHORT)
     b.run()
     assert b.sched.task("plant").period_s == pytest.approx(0.0003)
+
+
+def test_a_lockstep_run_keeps_the_collector_off_and_restores_it(cfg):
+    import gc
+
+    b = Bench(cfg, SHORT)
+    advance, seen = b.plant.advance, []
+
+    def watched(now):
+        seen.append(gc.isenabled())
+        advance(now)
+    b.plant.advance = watched
+    assert gc.isenabled()
+    r = b.run()
+    assert len(seen) == 401 and not any(seen)      # off for every tick of the run
+    assert gc.isenabled() and gc.get_freeze_count() == 0 and r.realtime_policy is None

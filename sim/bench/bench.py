@@ -9,7 +9,6 @@ attributes for the report, never feeding anything back into the firmware.
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import logging
 import math
@@ -39,6 +38,10 @@ log = logging.getLogger(__name__)
 _bench_ids = itertools.count(1)
 
 LOAD_WINDOW_S = 0.1
+#: the host policy of a lockstep run: only the cyclic collector, frozen after setup and off for the
+#: run (it keeps every frame and sample it makes to the end anyway, and makes no cyclic garbage:
+#: a collection would walk the growing log for nothing, ~5 % of a 6 s demo)
+LOCKSTEP_GC = RealtimeOptions(collect=False)
 BUS_FAULTS = ("drop", "delay", "duplicate", "corrupt", "bus_off")
 
 
@@ -341,8 +344,9 @@ class Bench:
 
     def run(self, progress=None) -> RunResult:
         """Run the scenario to its end (or duration_s); returns telemetry and figures."""
-        # in real time, first ask the host for what firmware.realtime lists (lockstep needs none)
-        host = policy(self.rt) if self.realtime else contextlib.nullcontext()
+        # in real time, first ask the host for what firmware.realtime lists; lockstep asks for
+        # nothing but the collector off for the run (LOCKSTEP_GC)
+        host = policy(self.rt if self.realtime else LOCKSTEP_GC)
         try:
             with host as granted:
                 for w in granted.warnings if granted else ():
@@ -369,7 +373,7 @@ class Bench:
                          bus_load_peak_pct=self.tap.peak_pct, scheduler_stats=stats, nodes=nodes,
                          start_pose=(cfg.plant.initial_pose[0], cfg.plant.initial_pose[1],
                                      math.radians(cfg.plant.initial_pose[2])),
-                         overruns=overruns, realtime_policy=granted.as_dict() if granted else None,
+                         overruns=overruns, realtime_policy=granted.as_dict() if self.realtime else None,
                          event_slots=[None if e.wheel is None else self._wheel_slot(e.wheel)
                                       for e in self.scenario.events],
                          channel=getattr(self.tap.bus, "channel_name", None))

@@ -40,6 +40,8 @@ from holocart.bus.lockstep import ManualClock
 from holocart.firmware.config import RobotConfig
 from holocart.firmware.model.dynamics import Dynamics, inertial_accel
 from holocart.firmware.model.kinematics import integrate_pose, limit_acceleration
+from holocart.firmware.runtime.realtime import policy
+from holocart.sim.bench.bench import LOCKSTEP_GC
 from holocart.sim.bench.scenario import Scenario, demo
 from holocart.sim.plant.plant import Plant
 
@@ -67,7 +69,8 @@ def run_floor(cfg: RobotConfig, seconds: float, scenario: Scenario | None = None
         return b
 
     try:
-        return _loop(cfg, seconds, scenario or demo(), plant, clock, bus)
+        with policy(LOCKSTEP_GC):   # the bench's lockstep host policy: the collector off for the run
+            return _loop(cfg, seconds, scenario or demo(), plant, clock, bus)
     finally:
         for b in buses:
             b.shutdown()
