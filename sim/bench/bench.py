@@ -144,6 +144,7 @@ class RunResult:
     telemetry: dict
     wire: list
     wall_s: float
+    cpu_s: float                           # CPU time of this thread over the same span as wall_s
     sim_s: float
     event_times: list[float]
     bus_bits: int
@@ -353,6 +354,7 @@ class Bench:
                     log.warning("real time: %s", w)
                 sched = self._schedule(progress)
                 t0 = time.perf_counter()   # (before the restart: in real time wall >= the clock's time)
+                c0 = time.thread_time()
                 if self.realtime:  # the scenario's t = 0 is now, not when the bench was built
                     self._restart_clock()
                     sched.start_over()   # every task from its first slot: setup is not run time
@@ -360,6 +362,7 @@ class Bench:
                     sched.run_until(self.duration_s)
                 finally:
                     wall = time.perf_counter() - t0
+                    cpu = time.thread_time() - c0
         finally:
             self.shutdown()
         stats = sched.stats()
@@ -368,7 +371,7 @@ class Bench:
         nodes = {"controller": self.controller.counters(),
                  **{f"driver{i}": d.counters() for i, d in enumerate(self.drivers)}}
         cfg = self.cfg
-        return RunResult(telemetry=tel, wire=self.tap.frames, wall_s=wall, sim_s=self.duration_s,
+        return RunResult(telemetry=tel, wire=self.tap.frames, wall_s=wall, cpu_s=cpu, sim_s=self.duration_s,
                          event_times=self.event_times, bus_bits=self.tap.bits_total,
                          bus_load_peak_pct=self.tap.peak_pct, scheduler_stats=stats, nodes=nodes,
                          start_pose=(cfg.plant.initial_pose[0], cfg.plant.initial_pose[1],

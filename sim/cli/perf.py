@@ -82,15 +82,12 @@ def lockstep(cfg, seconds: float, repeat: int) -> dict:
     cpu: dict[str, list[float]] = {"lockstep": [], "floor": []}   # CPU µs of this thread per simulated ms
     frames: dict[str, int] = {}
     for _ in range(repeat):
-        c0 = time.thread_time()
         f = run_floor(cfg, seconds)
-        cpu["floor"].append((time.thread_time() - c0) * 1e3 / seconds)
+        cpu["floor"].append(f["cpu_s"] * 1e3 / seconds)
         runs["floor"].append(f["real_time_factor"])
         frames["floor"] = f["frames"]
-        bench = Bench(cfg, demo(), duration_s=seconds)
-        c0 = time.thread_time()
-        r = bench.run()
-        cpu["lockstep"].append((time.thread_time() - c0) * 1e3 / seconds)
+        r = Bench(cfg, demo(), duration_s=seconds).run()
+        cpu["lockstep"].append(r.cpu_s * 1e3 / seconds)
         runs["lockstep"].append(r.real_time_factor)
         frames["lockstep"] = len(r.wire)
     for _ in range(repeat):
@@ -117,8 +114,9 @@ SCALE_RATES_HZ = (250, 500, 1000)
 
 def scaling(seconds: float) -> list[dict]:
     """Cost per simulated ms of the lockstep demo, bench and floor, by wheel count (kiwi3,
-    mecanum4, hex6) and loop rate (controller and drivers both at 250, 500, 1000 Hz); the CPU
-    time of this thread, so other load on the machine inflates it less than wall time."""
+    mecanum4, hex6) and loop rate (controller and drivers both at 250, 500, 1000 Hz): the CPU
+    time of this thread over each loop, which other load on the machine inflates less than wall
+    time."""
     from holocart.sim.bench.bench import Bench
     from holocart.sim.bench.scenario import demo
     from holocart.sim.perf.floor import run_floor
@@ -128,16 +126,11 @@ def scaling(seconds: float) -> list[dict]:
         for hz in SCALE_RATES_HZ:
             cfg = load_robot(CONFIG.with_name(f"{robot}.yaml"),
                              [f"controller.loop_rate_hz={hz}", f"drivers.loop_rate_hz={hz}"])
-            c0 = time.thread_time()
-            run_floor(cfg, seconds)
-            c1 = time.thread_time()
-            bench = Bench(cfg, demo(), duration_s=seconds)
-            c2 = time.thread_time()
-            bench.run()
-            c3 = time.thread_time()
+            f = run_floor(cfg, seconds)
+            r = Bench(cfg, demo(), duration_s=seconds).run()
             ms = seconds * 1e3
             rows.append({"robot": robot, "wheels": len(cfg.wheels), "rate_hz": hz,
-                         "bench_us_per_ms": (c3 - c2) * 1e6 / ms, "floor_us_per_ms": (c1 - c0) * 1e6 / ms})
+                         "bench_us_per_ms": r.cpu_s * 1e6 / ms, "floor_us_per_ms": f["cpu_s"] * 1e6 / ms})
     return rows
 
 

@@ -56,7 +56,8 @@ def _filters(ids) -> list:
 
 def run_floor(cfg: RobotConfig, seconds: float, scenario: Scenario | None = None) -> dict:
     """Run the floor for `seconds` of simulated time on the scenario's twist phases (default: the
-    demo); returns {'sim_s', 'wall_s', 'real_time_factor', 'frames', 'per_id', 'pose'}."""
+    demo); returns {'sim_s', 'wall_s', 'cpu_s' (this thread's, over the loop), 'real_time_factor',
+    'frames', 'per_id', 'pose'}."""
     plant = Plant(cfg)
     clock = ManualClock()
     chan = f"floor-{id(plant)}"
@@ -242,6 +243,7 @@ def _loop(cfg, seconds, scenario, plant, clock, bus) -> dict:  # noqa: C901 - on
 
     ticks = int(round(seconds * base_hz))
     t0 = time.perf_counter()
+    cpu0 = time.thread_time()
     for k in range(ticks + 1):
         now = k * base
         clock.t = now
@@ -526,9 +528,10 @@ def _loop(cfg, seconds, scenario, plant, clock, bus) -> dict:  # noqa: C901 - on
                     fr = field_code if phase.frame == "field" else 1 - field_code
                     host_bus.send_data(tw_c.frame_id, tw_c.encode_seq_checked((*phase.twist, fr, seq))[0])
     wall = time.perf_counter() - t0
+    cpu = time.thread_time() - cpu0
     per_id: dict[int, int] = {}
     for frame in log:
         per_id[frame[1]] = per_id.get(frame[1], 0) + 1
     pos = plant.body.position
-    return {"sim_s": ticks * base, "wall_s": wall, "real_time_factor": ticks * base / wall if wall > 0 else math.inf,
+    return {"sim_s": ticks * base, "wall_s": wall, "cpu_s": cpu, "real_time_factor": ticks * base / wall if wall > 0 else math.inf,
             "frames": len(log), "per_id": per_id, "pose": (pos.x, pos.y, plant.body.angle)}
