@@ -83,7 +83,7 @@ def test_configs_are_frozen():
     (KIWI.replace("mass_kg: 6.0", "mas_kg: 6.0"),
      "robot.yaml:6: chassis.mas_kg: unknown key 'mas_kg' (did you mean 'mass_kg'?)"),
     (KIWI + "controler:\n  loop_rate_hz: 5\n",
-     "robot.yaml:19: controler: unknown key 'controler' (did you mean 'controller'?)"),
+     f"robot.yaml:{KIWI.count(chr(10)) + 1}: controler: unknown key 'controler' (did you mean 'controller'?)"),  # the line after the file
     (KIWI.replace("radius_m: 0.03, node_id: 2", "radus_m: 0.03, node_id: 2"),
      "robot.yaml:13: wheels[1].radus_m: unknown key 'radus_m' (did you mean 'radius_m'?)"),
     (KIWI.replace("mass_kg: 6.0", "mass_kg: heavy"),

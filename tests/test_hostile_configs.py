@@ -183,7 +183,9 @@ def test_the_fields_that_switched_supervision_off_are_bounded():
 ])
 def test_a_plant_step_too_short_to_finish_or_longer_than_the_driver_period_is_refused(tmp_path, value, reason):
     bad = tmp_path / "m.yaml"
-    bad.write_text(MECANUM.read_text().replace("step_s: 0.0005", f"step_s: {value}"))
+    text = MECANUM.read_text()
+    assert text.count("step_s: 0.001 ") == 1                 # (the reference config's one plant step)
+    bad.write_text(text.replace("step_s: 0.001 ", f"step_s: {value} "))
     line = next(i for i, l in enumerate(bad.read_text().splitlines(), 1) if "step_s:" in l)
     with pytest.raises(ConfigError) as exc:
         load_robot(bad)
