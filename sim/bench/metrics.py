@@ -1,6 +1,6 @@
 """Per-phase figures and scenario expectations, computed from a run's telemetry arrays.
 
-Telemetry is a dict of equal-length numpy columns sampled every controller tick (see
+Telemetry is a dict of equal-length numpy columns sampled every controller tick by default (see
 sim/bench.py `TELEMETRY_COLUMNS`). Definitions, stated once:
 - twist error: mean norm of (commanded twist - true twist) over the phase after `settle_s`, in the
   command's frame (body twist for body phases; world velocity and yaw rate for field phases);
