@@ -114,10 +114,18 @@ def test_node_commands_refuse_the_lockstep_bus(capsys, command):
     (["perf", "--sim-seconds", "0"], "--sim-seconds: must be > 0"),
     (["perf", "--repeat", "0"], "--repeat: must be >= 1"),
     (["perf", "--rt-seconds", "inf"], "--rt-seconds: must be >= 0 and at most 3600 s"),
+    (["perf", "--scale-seconds", "-1"], "--scale-seconds: must be >= 0 and at most 3600 s"),
 ])
 def test_lengths_of_time_are_finite_and_bounded_before_anything_runs(tmp_path, capsys, argv, message):
     extra = ["--out", tmp_path / "o"] if argv[0] == "run" else []
     refused(capsys, *argv, *extra, contains=message)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("hz", ["0", "-250", "nan", "inf", "300", "2000"])
+def test_telemetry_rate_divides_the_controller_rate_before_anything_runs(tmp_path, capsys, hz):
+    refused(capsys, "run", MECANUM, "--telemetry-hz", hz, "--out", tmp_path / "o",
+            contains=f"--telemetry-hz: {float(hz):g} Hz is not the controller's 1000 Hz divided by a whole number")
     assert not (tmp_path / "o").exists()
 
 

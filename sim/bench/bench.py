@@ -9,7 +9,6 @@ attributes for the report, never feeding anything back into the firmware.
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import logging
 import math
@@ -23,7 +22,7 @@ import numpy as np
 from holocart.bus.bits import frame_bits
 from holocart.bus.factory import open_bus
 from holocart.bus.faults import FaultInjector
-from holocart.bus.lockstep import LockstepBus, get_channel, reset_channel
+from holocart.bus.lockstep import LockstepBus, get_channel, message, reset_channel
 from holocart.firmware.config import ConfigError, RobotConfig
 from holocart.firmware.controller.node import MotionController
 from holocart.firmware.driver.node import MotorDriver
@@ -40,14 +39,40 @@ log = logging.getLogger(__name__)
 _bench_ids = itertools.count(1)
 
 LOAD_WINDOW_S = 0.1
+#: the host policy of a lockstep run: only the cyclic collector, frozen after setup and off for the
+#: run (it keeps every frame and sample it makes to the end anyway, and makes no cyclic garbage:
+#: a collection would walk the growing log for nothing, ~5 % of a 6 s demo)
+LOCKSTEP_GC = RealtimeOptions(collect=False)
 BUS_FAULTS = ("drop", "delay", "duplicate", "corrupt", "bus_off")
+
+
+def telemetry_every(controller_hz: float, telemetry_hz: float | None) -> int:
+    """Controller ticks per telemetry sample for a telemetry rate (None: 1, every tick)."""
+    if telemetry_hz is None:
+        return 1
+    k = controller_hz / telemetry_hz if telemetry_hz > 0 and math.isfinite(telemetry_hz) else 0.0
+    if k < 1.0 - 1e-9 or abs(k - round(k)) > 1e-9:
+        raise ValueError(f"{telemetry_hz:g} Hz is not the controller's {controller_hz:g} Hz divided "
+                         f"by a whole number")
+    return int(round(k))
+
+
+def _plant_period(step_s: float, reader_period_s: float) -> float:
+    """The plant task's period in lockstep: the period of its fastest reader when that is a whole
+    number of plant steps (advance() then takes exactly the steps a task of step_s would have
+    taken by each instant it is read), else the plant step itself."""
+    k = round(reader_period_s / step_s)
+    if k >= 1 and abs(k * step_s - reader_period_s) <= 1e-12:
+        return reader_period_s
+    return step_s
 
 
 class WireTap:
     """Every frame on the bus, as seen by a passive listener: the log and the load figures.
 
     On the lockstep bus the tap is a wire monitor (`LockstepBus.set_monitor`): the channel hands
-    it every frame as it completes and queues nothing for it, and the bits come from the
+    it every frame as it completes (its frame tuple, kept as is: a can.Message is made only for
+    whoever asks for `RunResult.frames`) and queues nothing for it, and the bits come from the
     channel's exact statistics. On any other bus (virtual, socketcan: real time, `sim_interface`)
     it receives frames like a node and works out each frame's length itself. Either way
     `drain(now)` books the frames that ended by `now` at `now`: the same log and load figures.
@@ -56,7 +81,7 @@ class WireTap:
     def __init__(self, bus: can.BusABC, bitrate: int):
         self.bus = bus
         self.bitrate = bitrate
-        self.frames: list[can.Message] = []
+        self.frames: list = []   # frame tuples (lockstep) or can.Messages (any other bus)
         self.bits_total = 0
         self._window: list[tuple[float, int]] = []   # (drain time, bits booked then)
         self._wstart = 0
@@ -112,11 +137,15 @@ class WireTap:
 
 @dataclass
 class RunResult:
-    """What a run produced: telemetry columns, frames on the wire, timings and counters."""
+    """What a run produced: telemetry columns, frames on the wire, timings and counters.
+
+    `wire` holds the frames as the tap kept them (lockstep frame tuples, see bus.lockstep, or
+    can.Messages); `frames` is the same as can.Messages, made on first use."""
 
     telemetry: dict
-    frames: list
+    wire: list
     wall_s: float
+    cpu_s: float                           # CPU time of this thread over the same span as wall_s
     sim_s: float
     event_times: list[float]
     bus_bits: int
@@ -127,6 +156,17 @@ class RunResult:
     overruns: int = 0
     realtime_policy: dict | None = None   # what the host granted a real-time run (firmware.realtime)
     event_slots: list | None = None       # the wheel slot each event acted on (None: no wheel)
+
+    channel: str | None = None             # the lockstep channel the frames were heard on
+    _messages: list | None = None
+
+    @property
+    def frames(self) -> list[can.Message]:
+        """Every frame on the wire, in order, as can.Messages."""
+        if self._messages is None:
+            w = self.wire
+            self._messages = [message(f, self.channel) for f in w] if w and isinstance(w[0], tuple) else list(w)
+        return self._messages
 
     @property
     def real_time_factor(self) -> float:
@@ -139,7 +179,7 @@ class Bench:
     def __init__(self, cfg: RobotConfig, scenario: Scenario, *, realtime: bool = False,
                  bus_spec: str | None = None, seed: int = 0, duration_s: float | None = None,
                  spin_s: float | None = None, sim_interface: str = "lockstep",
-                 rt: RealtimeOptions | None = None, clock=None):
+                 rt: RealtimeOptions | None = None, clock=None, telemetry_hz: float | None = None):
         """sim_interface: the python-can interface of a lockstep (simulated-time) run: the
         lockstep bus (default; wire time and arbitration modelled), or "virtual" to measure
         python-can's own in-process bus (frames arrive at once, no wire model).
@@ -150,8 +190,16 @@ class Bench:
 
         clock: the clock of a real-time run (default: a RealClock). A test gives a SimClock whose
         tasks advance it to play a machine of known speed: the real-time schedule's logic (order,
-        every slot run or skipped) is then checked exactly, whatever this machine's speed."""
+        every slot run or skipped) is then checked exactly, whatever this machine's speed.
+
+        telemetry_hz: how often the telemetry is sampled (default: every controller tick, the full
+        rate); a whole fraction of the controller's rate (1000 Hz: 500, 250, 100, ...). The bus,
+        and so the bus log, does not depend on it."""
         self.cfg = cfg
+        try:
+            self.telemetry_every = telemetry_every(cfg.controller.loop_rate_hz, telemetry_hz)
+        except ValueError as exc:
+            raise ConfigError(f"telemetry rate: {exc}") from None
         self.scenario = scenario
         for ev in scenario.events:  # fail before opening anything, not at the event's time
             if ev.wheel is not None:
@@ -315,14 +363,16 @@ class Bench:
 
     def run(self, progress=None) -> RunResult:
         """Run the scenario to its end (or duration_s); returns telemetry and figures."""
-        # in real time, first ask the host for what firmware.realtime lists (lockstep needs none)
-        host = policy(self.rt) if self.realtime else contextlib.nullcontext()
+        # in real time, first ask the host for what firmware.realtime lists; lockstep asks for
+        # nothing but the collector off for the run (LOCKSTEP_GC)
+        host = policy(self.rt if self.realtime else LOCKSTEP_GC)
         try:
             with host as granted:
                 for w in granted.warnings if granted else ():
                     log.warning("real time: %s", w)
                 sched = self._schedule(progress)
                 t0 = time.perf_counter()   # (before the restart: in real time wall >= the clock's time)
+                c0 = time.thread_time()
                 if self.realtime:  # the scenario's t = 0 is now, not when the bench was built
                     self._restart_clock()
                     sched.start_over()   # every task from its first slot: setup is not run time
@@ -330,6 +380,7 @@ class Bench:
                     sched.run_until(self.duration_s)
                 finally:
                     wall = time.perf_counter() - t0
+                    cpu = time.thread_time() - c0
         finally:
             self.shutdown()
         stats = sched.stats()
@@ -338,14 +389,15 @@ class Bench:
         nodes = {"controller": self.controller.counters(),
                  **{f"driver{i}": d.counters() for i, d in enumerate(self.drivers)}}
         cfg = self.cfg
-        return RunResult(telemetry=tel, frames=self.tap.frames, wall_s=wall, sim_s=self.duration_s,
+        return RunResult(telemetry=tel, wire=self.tap.frames, wall_s=wall, cpu_s=cpu, sim_s=self.duration_s,
                          event_times=self.event_times, bus_bits=self.tap.bits_total,
                          bus_load_peak_pct=self.tap.peak_pct, scheduler_stats=stats, nodes=nodes,
                          start_pose=(cfg.plant.initial_pose[0], cfg.plant.initial_pose[1],
                                      math.radians(cfg.plant.initial_pose[2])),
-                         overruns=overruns, realtime_policy=granted.as_dict() if granted else None,
+                         overruns=overruns, realtime_policy=granted.as_dict() if self.realtime else None,
                          event_slots=[None if e.wheel is None else self._wheel_slot(e.wheel)
-                                      for e in self.scenario.events])
+                                      for e in self.scenario.events],
+                         channel=getattr(self.tap.bus, "channel_name", None))
 
     def _schedule(self, progress) -> Scheduler:
         """Every task of the run on one scheduler, in the order that makes an instant consistent."""
@@ -372,18 +424,23 @@ class Bench:
         # the deadline, so its lateness measures the clock, not the work queued in front of it;
         # plant and drivers follow it in the same wake-up (every distinct instant costs a sleep
         # and a spin), the plant stepping up to the drivers' instant in its fixed steps.
+        #
+        # Lockstep runs each rate group as one dispatch (every dispatch costs the scheduler a heap
+        # pop and push): the plant at the fastest rate that reads it, stepping up to it in its
+        # fixed steps (the same steps at the same instants as a task of its own step), the
+        # drivers as one task, the events and the telemetry as one. Same order, same frames.
         c_period = 1.0 / cfg.controller.loop_rate_hz
         d_period = 1.0 / cfg.drivers.loop_rate_hz
         n = len(self.drivers)
+        self._driver_tasks = list(self.drivers)
         if self.realtime:
             sched.add_node(self.controller, c_period)
             sched.add("plant", max(cfg.plant.step_s, d_period), self.plant.advance)
+            for i in range(n):
+                sched.add(f"driver{i}", d_period, self._driver_tick(i))
         else:
-            sched.add("plant", cfg.plant.step_s, self.plant.advance)
-        self._driver_tasks = list(self.drivers)
-        for i in range(n):
-            sched.add(f"driver{i}", d_period, self._driver_tick(i))
-        if not self.realtime:
+            sched.add("plant", _plant_period(cfg.plant.step_s, min(c_period, d_period)), self.plant.advance)
+            sched.add("drivers", d_period, self._drivers_tick())
             sched.add_node(self.controller, c_period)
         sched.add("host", 1.0 / cfg.bus.protocol.command_rate_hz / 4, self.host.tick)
         pending = sorted(enumerate(self.scenario.events), key=lambda e: (e[1].at_s, e[0]))
@@ -416,9 +473,16 @@ class Bench:
                         self._inject(s[3])
                         s[0] += s[1]
 
-        sched.add("events", c_period, events)
         self._init_telemetry()
-        sched.add("telemetry", c_period, self._sample)
+        telemetry = self._telemetry_task()
+        if self.realtime:
+            sched.add("events", c_period, events)
+            sched.add("telemetry", c_period, telemetry)
+        else:
+            def observers(now: float) -> None:
+                events(now)
+                telemetry(now)
+            sched.add("observers", c_period, observers)
         if progress is not None:
             sched.add("progress", 0.1, lambda now: progress(now, self.duration_s))
         return sched
@@ -435,6 +499,20 @@ class Bench:
             d.tick(now)
         return tick
 
+    def _drivers_tick(self):
+        """Every driver's poll and tick, in slot order, as one task (lockstep)."""
+        silent = self.silent            # both mutated in place by the events
+        tasks = self._driver_tasks
+        slots = range(len(tasks))
+
+        def tick(now: float) -> None:
+            for i in slots:
+                if i not in silent:
+                    d = tasks[i]
+                    d.poll(now)
+                    d.tick(now)
+        return tick
+
     # --- telemetry -----------------------------------------------------------------------------
     #: telemetry columns: one value per sample ...
     SCALAR_COLUMNS = ("t", "true_x", "true_y", "true_heading", "true_vx", "true_vy", "true_wz",
@@ -445,10 +523,27 @@ class Bench:
     WHEEL_COLUMNS = ("setpoints", "measured_wheel_speeds", "true_wheel_speeds", "wheel_slip", "currents")
 
     def _init_telemetry(self) -> None:
-        # one tuple per sample (cheaper than a list per column); columns are cut out at the end
+        # one flat tuple per sample (cheaper than a list per column, and than nested tuples for
+        # numpy); columns are cut out at the end
         self._rows: list[tuple] = []
         self._wheel_rows: list[tuple] = []
         self._n = len(self.cfg.wheels)
+
+    def _telemetry_task(self):
+        """Every controller tick: the tap books the frames (the load figures do not depend on the
+        telemetry rate), and every `telemetry_every`-th tick a sample is taken."""
+        every = self.telemetry_every
+        if every == 1:
+            return self._sample
+        sample, drain = self._sample, self.tap.drain
+        ticks = itertools.count()
+
+        def telemetry(now: float) -> None:
+            if next(ticks) % every == 0:
+                sample(now)
+            else:
+                drain(now)
+        return telemetry
 
     def _sample(self, now: float) -> None:
         tap = self.tap
@@ -460,14 +555,14 @@ class Bench:
         cvx, cvy, cwz = c.cmd_twist
         self._rows.append((now, x, y, heading, vx, vy, wz, ox, oy, oh, tvx, tvy, twz, cvx, cvy, cwz,
                            c.slip_residual, c.state, c.saturation_events, tap.load_pct(now)))
-        self._wheel_rows.append((c.wheel_setpoints, c.wheel_speeds, speeds, slip, currents))
+        self._wheel_rows.append(c.wheel_setpoints + c.wheel_speeds + speeds + slip + currents)
 
     def _telemetry(self) -> dict[str, np.ndarray]:
         """The samples as columns: a float array per scalar column, (T, N) per wheel column."""
         if not self._rows:
             return {k: np.asarray([], dtype=float) for k in self.SCALAR_COLUMNS + self.WHEEL_COLUMNS}
         rows = np.array(self._rows, dtype=float)                # (T, scalar columns)
-        wheels = np.array(self._wheel_rows, dtype=float)        # (T, wheel columns, N)
+        wheels = np.array(self._wheel_rows, dtype=float).reshape(len(self._wheel_rows), -1, self._n)  # (T, wheel columns, N)
         tel = {k: np.ascontiguousarray(rows[:, j]) for j, k in enumerate(self.SCALAR_COLUMNS)}
         tel.update({k: np.ascontiguousarray(wheels[:, j, :]) for j, k in enumerate(self.WHEEL_COLUMNS)})
         return tel

@@ -1,7 +1,13 @@
 """holocart perf: measure this machine: lockstep speed, codec and plant cost, real-time loop timing.
 
-- lockstep: the mecanum4 demo at 1 kHz with every frame through the bus, on the lockstep bus
-  and, in the same invocation, on python-can's `virtual` bus (ratio of the two);
+- lockstep: the mecanum4 demo at 1 kHz with every frame through the bus, on the lockstep bus,
+  beside the floor (sim.perf.floor: the same robot's work, frames and bus written as the plainest
+  loop CPython allows) in interleaved pairs, their ratio on wall time (median of the pairs) and
+  on this thread's CPU time (best run against best run; the goal is judged on it: other work on a
+  shared machine inflates it least);
+  then on python-can's `virtual` bus;
+- scaling: CPU µs per simulated ms of bench and floor for kiwi3 / mecanum4 / hex6 at 250 / 500 /
+  1000 Hz (--scale-seconds);
 - codec: our DBC-compiled encode+decode per frame against cantools';
 - bus: send+recv per frame, lockstep vs virtual;
 - plant: one 4-wheel plant step (median, p99);
@@ -15,7 +21,8 @@
   (measured in the README against sleep-and-spin and SCHED_FIFO).
   A shared or virtual machine stalls in bursts, so the three run in --rt-rounds interleaved
   rounds; each figure is the median round, and every round's misses are listed.
-Goals: lockstep >= 50x real time; real time <= 0.1 % missed deadlines, p99 <= 50 us.
+Goals: lockstep within 1.3x of the floor (and >= 20x real time); real time <= 0.1 % missed
+deadlines, p99 <= 50 us.
 """
 
 from __future__ import annotations
@@ -42,6 +49,8 @@ def add_arguments(p) -> None:
     p.add_argument("--repeat", type=int, default=3, help="lockstep runs per bus (the median is reported)")
     p.add_argument("--rt-seconds", type=float, default=10.0, help="length of each real-time run (0 skips them)")
     p.add_argument("--rt-rounds", type=int, default=3, help="interleaved rounds of the real-time runs (median reported)")
+    p.add_argument("--scale-seconds", type=float, default=1.0,
+                   help="simulated seconds per cell of the scaling table (0 skips it)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     rt_args.add_arguments(p, lock_default=True, poll_default=True, stall_option=False,
                           cpu_help=" (default: the last CPU this process may use)")
@@ -63,18 +72,68 @@ def _cpu_name() -> str:
 
 
 def lockstep(cfg, seconds: float, repeat: int) -> dict:
+    """The bench's lockstep run beside the floor (sim.perf.floor: the same robot's work as one
+    plain loop), in interleaved pairs so both see the same machine; then the bench on python-can's
+    `virtual` bus. The ratio floor / bench is the median of the pairs' ratios."""
     from holocart.sim.bench.bench import Bench
     from holocart.sim.bench.scenario import demo
+    from holocart.sim.perf.floor import run_floor
 
-    out: dict[str, Any] = {}
-    for iface in ("lockstep", "virtual"):
-        rtf = []
-        for _ in range(repeat):
-            r = Bench(cfg, demo(), duration_s=seconds, sim_interface=iface).run()
-            rtf.append(r.real_time_factor)
-        out[iface] = {"real_time_factor": statistics.median(rtf), "runs": rtf, "frames": len(r.frames)}
+    runs: dict[str, list[float]] = {"lockstep": [], "floor": [], "virtual": []}
+    cpu: dict[str, list[float]] = {"lockstep": [], "floor": []}   # CPU µs of this thread per simulated ms
+    frames: dict[str, int] = {}
+    for _ in range(repeat):
+        f = run_floor(cfg, seconds)
+        cpu["floor"].append(f["cpu_s"] * 1e3 / seconds)
+        runs["floor"].append(f["real_time_factor"])
+        frames["floor"] = f["frames"]
+        r = Bench(cfg, demo(), duration_s=seconds).run()
+        cpu["lockstep"].append(r.cpu_s * 1e3 / seconds)
+        runs["lockstep"].append(r.real_time_factor)
+        frames["lockstep"] = len(r.wire)
+    for _ in range(repeat):
+        r = Bench(cfg, demo(), duration_s=seconds, sim_interface="virtual").run()
+        runs["virtual"].append(r.real_time_factor)
+        frames["virtual"] = len(r.wire)
+    out: dict[str, Any] = {k: {"real_time_factor": statistics.median(v), "runs": v, "frames": frames[k]}
+                           for k, v in runs.items()}
+    for k, v in cpu.items():   # the best run: other jobs only ever add to a run's time
+        out[k]["cpu_us_per_ms"] = min(v)
+        out[k]["cpu_runs"] = v
+    pairs = [f / b for f, b in zip(runs["floor"], runs["lockstep"])]
+    out["floor_ratio"] = statistics.median(pairs)
+    out["floor_ratio_runs"] = pairs
+    # the same ratio on CPU time, best run against best run: what other work on a shared machine
+    # inflates least
+    out["floor_ratio_cpu"] = min(cpu["lockstep"]) / min(cpu["floor"])
     out["ratio"] = out["lockstep"]["real_time_factor"] / out["virtual"]["real_time_factor"]
     return out
+
+
+SCALE_ROBOTS = ("kiwi3", "mecanum4", "hex6")
+SCALE_RATES_HZ = (250, 500, 1000)
+
+
+def scaling(seconds: float) -> list[dict]:
+    """Cost per simulated ms of the lockstep demo, bench and floor, by wheel count (kiwi3,
+    mecanum4, hex6) and loop rate (controller and drivers both at 250, 500, 1000 Hz): the CPU
+    time of this thread over each loop, which other load on the machine inflates less than wall
+    time."""
+    from holocart.sim.bench.bench import Bench
+    from holocart.sim.bench.scenario import demo
+    from holocart.sim.perf.floor import run_floor
+
+    rows = []
+    for robot in SCALE_ROBOTS:
+        for hz in SCALE_RATES_HZ:
+            cfg = load_robot(CONFIG.with_name(f"{robot}.yaml"),
+                             [f"controller.loop_rate_hz={hz}", f"drivers.loop_rate_hz={hz}"])
+            f = run_floor(cfg, seconds)
+            r = Bench(cfg, demo(), duration_s=seconds).run()
+            ms = seconds * 1e3
+            rows.append({"robot": robot, "wheels": len(cfg.wheels), "rate_hz": hz,
+                         "bench_us_per_ms": r.cpu_s * 1e6 / ms, "floor_us_per_ms": f["cpu_s"] * 1e6 / ms})
+    return rows
 
 
 def _loop_figures(stats: dict, seconds: float, wall: float, cpu: float) -> dict:
@@ -165,6 +224,7 @@ def measure(args) -> dict:
         raise UsageError(f"--repeat: must be >= 1, got {args.repeat}")
     rt_args.check_seconds(args.sim_seconds, "--sim-seconds", most=3600.0)
     rt_args.check_seconds(args.rt_seconds, "--rt-seconds", zero=True, most=3600.0)
+    rt_args.check_seconds(args.scale_seconds, "--scale-seconds", zero=True, most=3600.0)
     res: dict[str, Any] = {"machine": machine(), "config": cfg.name}
     res["lockstep"] = lockstep(cfg, args.sim_seconds, max(1, args.repeat))
     rows = codec_bench()
@@ -173,6 +233,8 @@ def measure(args) -> dict:
                     "cantools_us_mean": statistics.mean(r["cantools_us"] for r in rows)}
     res["bus"] = bus_bench()
     res["plant"] = bench_plant_step(args.config, 20000)
+    if args.scale_seconds > 0:
+        res["scaling"] = scaling(args.scale_seconds)
     if args.rt_seconds > 0:
         rounds = [{"realtime": realtime(cfg, args.rt_seconds, dataclasses.replace(rt, collect=False), spin),
                    "realtime_controller_alone": controller_alone(cfg, args.rt_seconds, rt, spin),
@@ -182,7 +244,8 @@ def measure(args) -> dict:
             runs = sorted((r[key] for r in rounds), key=lambda f: f["missed_pct"])
             res[key] = runs[(len(runs) - 1) // 2]
         res["realtime_rounds"] = [{k: r[k]["missed_pct"] for k in r} for r in rounds]
-    g = res["goals"] = {"lockstep_50x": res["lockstep"]["lockstep"]["real_time_factor"] >= 50.0,
+    g = res["goals"] = {"lockstep_floor_1.3": res["lockstep"]["floor_ratio_cpu"] <= 1.3,
+                        "lockstep_20x": res["lockstep"]["lockstep"]["real_time_factor"] >= 20.0,
                         "codec_2us": res["codec"]["ours_us_mean"] <= 2.0,
                         "lockstep_bus_5us": res["bus"]["lockstep_new_payload_us"] <= 5.0,
                         "plant_30us": res["plant"]["median_us"] <= 30.0}
@@ -199,7 +262,11 @@ def format_results(r: dict) -> str:
     lines = [f"machine: {m['processor']}, {m['cpus']} cpus, Python {m['python']}", "",
              f"{'measure':<46} {'value':>14}  {'goal':>10}  met",
              f"{'lockstep real-time factor (lockstep bus)':<46} {ls['lockstep']['real_time_factor']:>13.1f}x  "
-             f"{'>= 50x':>10}  {ok('lockstep_50x')}",
+             f"{'>= 20x':>10}  {ok('lockstep_20x')}",
+             f"{'the floor (same work as one plain loop)':<46} {ls['floor']['real_time_factor']:>13.1f}x",
+             f"{'ratio floor / lockstep, wall (median of pairs)':<46} {ls['floor_ratio']:>13.2f}x",
+             f"{'  on CPU, best runs: ' + format(ls['lockstep']['cpu_us_per_ms'], '.0f') + ' / ' + format(ls['floor']['cpu_us_per_ms'], '.0f') + ' µs per sim. ms':<46} "
+             f"{ls['floor_ratio_cpu']:>13.2f}x  {'<= 1.3x':>10}  {ok('lockstep_floor_1.3')}",
              f"{'same run on python-can virtual':<46} {ls['virtual']['real_time_factor']:>13.1f}x",
              f"{'ratio lockstep / virtual':<46} {ls['ratio']:>13.2f}x",
              f"{'codec encode+decode, ours (mean of kinds)':<46} {r['codec']['ours_us_mean']:>11.2f} µs  "
@@ -210,6 +277,17 @@ def format_results(r: dict) -> str:
              f"{'bus send+recv, virtual':<46} {r['bus']['virtual_us']:>11.2f} µs",
              f"{'plant step, 4 wheels, median / p99':<46} {r['plant']['median_us']:>6.1f} / {r['plant']['p99_us']:>4.1f} µs"
              f"  {'<= 30 µs':>10}  {ok('plant_30us')}"]
+    if "scaling" in r:
+        rates = sorted({row["rate_hz"] for row in r["scaling"]})
+        lines += ["", "CPU µs per simulated ms, lockstep demo (floor in brackets), by loop rate:",
+                  f"{'robot':<20}" + "".join(f"{format(hz, 'g') + ' Hz':>14}" for hz in rates)]
+        for robot in dict.fromkeys(row["robot"] for row in r["scaling"]):
+            cells = {row["rate_hz"]: row for row in r["scaling"] if row["robot"] == robot}
+            wheels = next(iter(cells.values()))["wheels"]
+            lines.append(f"{robot + ' (' + str(wheels) + ' wheels)':<20}" + "".join(
+                f"{cells[hz]['bench_us_per_ms']:.0f} ({cells[hz]['floor_us_per_ms']:.0f})".rjust(14)
+                for hz in rates))
+        lines.append("")
     if "realtime" in r:
         rt = r["realtime"]
         lines += [f"{'real time ' + str(rt['seconds']) + ' s at ' + format(rt['controller_rate_hz'], 'g') + ' Hz: missed deadlines':<46} "

@@ -22,7 +22,9 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 
+from holocart.bus.lockstep import message
 from holocart.firmware.config import load_robot
 from holocart.firmware.errors import UsageError
 from holocart.firmware.runtime.clock import DEFAULT_SPIN_S, RealClock
@@ -50,6 +52,9 @@ def add_arguments(p) -> None:
                         "(2024-05-01T12:00:00Z) or 'now' (default: 2000-01-01T00:00:00Z in lockstep, "
                         "the wall clock in real time)")
     p.add_argument("--no-plot", action="store_true", help="skip report.png")
+    p.add_argument("--telemetry-hz", type=float, metavar="HZ",
+                   help="sample the telemetry at HZ, the controller's rate divided by a whole number "
+                        "(default: every controller tick); the bus log does not change")
     rt_args.add_arguments(p)
 
 
@@ -126,18 +131,19 @@ def log_messages(frames, channel: str, epoch: float | None, wall_start: float | 
 
     Lockstep frames carry simulated time from 0; in real time an interface stamps frames with
     the wall clock (virtual, socketcan) or with the run time (lockstep on the wall clock):
-    `wall_start` (the wall clock at t = 0) tells which is which. Copies: received frames are
-    shared and read-only.
+    `wall_start` (the wall clock at t = 0) tells which is which. `frames` are the run's wire
+    (`RunResult.wire`: lockstep frame tuples, each made into a new Message here, or received
+    Messages, copied: they are shared and read-only).
     """
-    for msg in frames:
-        t = msg.timestamp
+    for f in frames:
+        out = message(f, channel) if isinstance(f, tuple) else copy.copy(f)
+        t = out.timestamp
         if wall_start is not None:
             if t > 1e8:        # stamped by the interface with the wall clock
                 t -= wall_start
             base = wall_start if epoch is None else epoch
         else:
             base = 0.0 if epoch is None else epoch
-        out = copy.copy(msg)
         out.timestamp = base + t
         out.channel = channel
         yield out
@@ -204,7 +210,7 @@ def build_summary(cfg, scenario, result, args_seed: int, mode: str) -> dict:
         "wall_s": result.wall_s,
         "real_time_factor": result.real_time_factor,
         "bitrate": cfg.bus.bitrate,
-        "frames": len(result.frames),
+        "frames": len(result.wire),
         "bus_load_mean": bits_mean,
         "bus_load_peak": result.bus_load_peak_pct,
         "overruns": result.overruns,
@@ -225,23 +231,36 @@ def write_outputs(out: Path, cfg, scenario, result, summary: dict, log_name: str
     out.mkdir(parents=True, exist_ok=True)
     channel = "".join(c if c.isprintable() and not c.isspace() else "_" for c in str(channel or cfg.bus.channel))
     with can.Logger(str(out / log_name)) as logger:
-        for msg in log_messages(result.frames, channel, epoch, wall_start):
+        for msg in log_messages(result.wire, channel, epoch, wall_start):
             logger.on_message_received(msg)
     tel = result.telemetry
     names = [w.name for w in cfg.wheels]
-    with open(out / "telemetry.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        scalar = [k for k, v in tel.items() if v.ndim == 1]
-        vector = [k for k, v in tel.items() if v.ndim == 2]
-        w.writerow(scalar + [f"{k}.{n}" for k in vector for n in names])
-        for i in range(len(tel["t"])):
-            w.writerow([f"{tel[k][i]:.9g}" for k in scalar] + [f"{tel[k][i, j]:.9g}" for k in vector
-                                                             for j in range(len(names))])
+    write_telemetry_csv(out / "telemetry.csv", tel, names)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     if plot and len(tel["t"]):
         from holocart.sim.bench.report import draw
 
         draw(path=out / "report.png", **report_inputs(cfg, scenario, result, summary))
+
+
+def write_telemetry_csv(path: Path, tel: dict, names: list[str]) -> None:
+    """telemetry.csv: a header, then one row per sample, every value as %.9g; the columns as one
+    table, written a row string at a time (not a value at a time)."""
+    scalar = [k for k, v in tel.items() if v.ndim == 1]
+    vector = [k for k, v in tel.items() if v.ndim == 2]
+    header = scalar + [f"{k}.{n}" for k in vector for n in names]
+    rows = len(tel["t"])
+    table = np.empty((rows, len(header)))
+    for j, k in enumerate(scalar):
+        table[:, j] = tel[k]
+    j = len(scalar)
+    for k in vector:
+        table[:, j:j + len(names)] = tel[k]
+        j += len(names)
+    line = ",".join(["%.9g"] * len(header)) + "\r\n"   # (the csv module's line ending)
+    with open(path, "w", newline="") as f:
+        csv.writer(f).writerow(header)
+        f.writelines([line % tuple(r) for r in table.tolist()])
 
 
 def report_inputs(cfg, scenario, result, summary: dict) -> dict:
@@ -289,6 +308,12 @@ def run(args) -> int:
     scenario = load_scenario(args.scenario, cfg, warnings) if args.scenario else demo()
     # every argument is checked before anything is opened or run
     rt_args.check_seconds(args.duration, "--duration")
+    if args.telemetry_hz is not None:
+        from holocart.sim.bench.bench import telemetry_every
+        try:
+            telemetry_every(cfg.controller.loop_rate_hz, args.telemetry_hz)
+        except ValueError as exc:
+            raise UsageError(f"--telemetry-hz: {exc}") from None
     if args.bus is not None and not args.realtime:
         raise UsageError(f"--bus {args.bus}: only with --realtime (a lockstep run uses its own simulated bus)")
     channel = cfg.bus.channel
@@ -305,7 +330,7 @@ def run(args) -> int:
     out = Path(args.out) if args.out else Path("runs") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     prepare_out(out, (log_name, *OUTPUTS))
     bench = Bench(cfg, scenario, realtime=args.realtime, bus_spec=args.bus, seed=args.seed,
-                  duration_s=args.duration, spin_s=spin, rt=rt, clock=clock)
+                  duration_s=args.duration, spin_s=spin, rt=rt, clock=clock, telemetry_hz=args.telemetry_hz)
     mode = "real time" if args.realtime else "lockstep"
     print(f"holocart run: {cfg.name}, scenario {scenario.name}, {bench.duration_s:g} s, {mode}"
           + (f" on {args.bus}" if args.bus else ""), flush=True)
