@@ -19,10 +19,13 @@ copies in test modules.
 from __future__ import annotations
 
 import math
+import random
 from collections import deque
 from typing import Iterable
 
 import can
+
+from holocart.firmware.runtime.clock import SimClock
 
 __all__ = ["RecordingBus", "FirstOrderMotor", "ExactWheel", "frames"]
 
@@ -245,3 +248,24 @@ class ExactWheel:
 def frames(codec, rows: Iterable[tuple], timestamp: float = 0.0) -> list[can.Message]:
     """Messages of `codec` for value rows in signal order (a convenience for injecting)."""
     return [codec.message_seq(r, timestamp=timestamp) for r in rows]
+
+
+class StallClock(SimClock):
+    """Simulated time whose wake-ups are late: with probability `p` by up to `max_s` (uniform,
+    seeded). A loaded host, deterministically and whatever this machine's speed."""
+
+    def __init__(self, seed: int, p: float, max_s: float):
+        super().__init__()
+        self._rng = random.Random(seed)
+        self.p, self.max_s = p, max_s
+        self.stalls = 0
+
+    def wait_ns(self, t_ns: int) -> int:
+        super().wait_ns(t_ns)
+        if self._rng.random() < self.p:
+            self.stalls += 1
+            self.advance(self._rng.uniform(0.0, self.max_s))
+        return self.now_ns()
+
+    def sleep_until_ns(self, t_ns: int) -> None:
+        self.wait_ns(t_ns)

@@ -11,6 +11,7 @@ from holocart.firmware.config import load_robot
 from holocart.sim.bench.bench import Bench
 from holocart.sim.bench.scenario import Scenario
 from holocart.sim.plant.plant import with_plant
+from fakes import StallClock
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -53,16 +54,17 @@ def test_the_lockstep_host_is_only_delivered_what_it_reads(cfg):
     assert b.host.rx_frames == states                # its acceptance filter: ControllerState only
 
 
-RT_TASKS = ["controller", "plant", "driver0", "driver1", "driver2", "driver3"]
+#: the controller owns the deadline; the plant and every driver share one task (one instant)
+RT_TASKS = ["controller", "drivers"]
 
 
 def test_real_time_runs_the_controller_first_and_wakes_once_per_period(cfg):
     b = Bench(cfg, SHORT, realtime=True, clock=SimClock())
     r = b.run()
     names = [t.name for t in b.sched.tasks]
-    assert names[:6] == RT_TASKS                     # the controller owns the deadline: first
+    assert names[:2] == RT_TASKS                     # the controller owns the deadline: first
     tasks = r.scheduler_stats["tasks"]
-    assert tasks["plant"]["period_s"] == pytest.approx(1e-3)   # two 0.5 ms plant steps per wake-up
+    assert tasks["drivers"]["period_s"] == pytest.approx(1e-3)   # the plant steps up to each wake-up
     for name in RT_TASKS:                            # every 1 ms slot of the 0.4 s run, from t = 0
         assert tasks[name]["ticks"] == 401 and tasks[name]["skipped"] == 0, name
     assert b.plant.time == pytest.approx(0.4, abs=1e-12)
@@ -189,3 +191,23 @@ def test_a_lockstep_run_keeps_the_collector_off_and_restores_it(cfg):
     r = b.run()
     assert len(seen) == 401 and not any(seen)      # off for every tick of the run
     assert gc.isenabled() and gc.get_freeze_count() == 0 and r.realtime_policy is None
+
+
+SIDEWAYS = Scenario.model_validate({"name": "sideways", "phases": [{"name": "left", "for_s": 1.5, "twist": [0, 0.2, 0]}]})
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_real_time_on_a_host_that_stalls_keeps_the_wheels_together(cfg, seed):
+    """A third of the wake-ups late by up to 1.8 driver periods: the drivers still read the plant
+    at the instant it was stepped to, so every wheel follows its setpoint and a sideways Mecanum
+    robot keeps its heading (as separate tasks, reading later times than the plant's, the rear
+    wheels ran 2 % fast: 0.08 rad/s over this bound)."""
+    clock = StallClock(seed, p=0.3, max_s=0.0018)
+    r = Bench(cfg, SIDEWAYS, realtime=True, clock=clock).run()
+    assert clock.stalls > 300
+    tel = r.telemetry
+    settled = tel["t"] > 0.8
+    true = tel["true_wheel_speeds"][settled].mean(axis=0)
+    want = tel["setpoints"][settled].mean(axis=0)
+    assert abs(true - want).max() <= 0.02 * abs(want).max(), (true, want)
+    assert abs(tel["true_heading"]).max() <= 0.005

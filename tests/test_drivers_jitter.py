@@ -10,7 +10,6 @@ seeded random stall plays the loaded host, deterministically and whatever this m
 from __future__ import annotations
 
 import itertools
-import random
 from pathlib import Path
 
 import can
@@ -18,8 +17,8 @@ import pytest
 
 from holocart.bus.codec import protocol
 from holocart.firmware.config import load_robot
-from holocart.firmware.runtime.clock import SimClock
 from holocart.sim.bench.nodes import ControllerSide, DriversSide
+from fakes import StallClock
 
 ROOT = Path(__file__).resolve().parents[1]
 #: the robot of the vcan tests (tests/test_nodes_vcan.py): 100 Hz loops, coarse encoders
@@ -29,26 +28,6 @@ SETS = ["controller.loop_rate_hz=100", "drivers.loop_rate_hz=100", "drivers.feed
 CFG = load_robot(ROOT / "configs" / "mecanum4.yaml", SETS)
 P = protocol()
 _CHANNELS = itertools.count()
-
-
-class StallClock(SimClock):
-    """Simulated time whose wake-ups are late: with probability `p` by up to `max_s` (uniform)."""
-
-    def __init__(self, seed: int, p: float, max_s: float):
-        super().__init__()
-        self._rng = random.Random(seed)
-        self.p, self.max_s = p, max_s
-        self.stalls = 0
-
-    def wait_ns(self, t_ns: int) -> int:
-        super().wait_ns(t_ns)
-        if self._rng.random() < self.p:
-            self.stalls += 1
-            self.advance(self._rng.uniform(0.0, self.max_s))
-        return self.now_ns()
-
-    def sleep_until_ns(self, t_ns: int) -> None:
-        self.wait_ns(t_ns)
 
 
 def drive(seed: int, vx: float, vy: float, p: float = 0.3, max_s: float = 0.018):

@@ -431,13 +431,13 @@ class Bench:
         # drivers as one task, the events and the telemetry as one. Same order, same frames.
         c_period = 1.0 / cfg.controller.loop_rate_hz
         d_period = 1.0 / cfg.drivers.loop_rate_hz
-        n = len(self.drivers)
         self._driver_tasks = list(self.drivers)
         if self.realtime:
+            # the drivers read the plant at the instant it was stepped to, all in one task: as
+            # tasks of their own each would read a later time from the clock than the plant's
+            # (see sim/bench/nodes.py DriversSide.schedule)
             sched.add_node(self.controller, c_period)
-            sched.add("plant", max(cfg.plant.step_s, d_period), self.plant.advance)
-            for i in range(n):
-                sched.add(f"driver{i}", d_period, self._driver_tick(i))
+            sched.add("drivers", d_period, self._world_tick())
         else:
             sched.add("plant", _plant_period(cfg.plant.step_s, min(c_period, d_period)), self.plant.advance)
             sched.add("drivers", d_period, self._drivers_tick())
@@ -487,16 +487,14 @@ class Bench:
             sched.add("progress", 0.1, lambda now: progress(now, self.duration_s))
         return sched
 
-    def _driver_tick(self, i: int):
-        silent = self.silent            # both mutated in place by the events
-        tasks = self._driver_tasks
+    def _world_tick(self):
+        """Real time: the plant up to now in its fixed steps, then every driver at the plant's time."""
+        plant = self.plant
+        drivers = self._drivers_tick()
 
         def tick(now: float) -> None:
-            if i in silent:
-                return
-            d = tasks[i]
-            d.poll(now)
-            d.tick(now)
+            plant.advance(now)
+            drivers(plant.time)
         return tick
 
     def _drivers_tick(self):
