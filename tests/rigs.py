@@ -34,6 +34,7 @@ import math
 import shutil
 import signal
 import subprocess
+import struct
 import sys
 import time
 from collections.abc import Callable
@@ -779,3 +780,66 @@ class RemoteRig(NodeProcesses):
             self.client.shutdown()
             self.client = None
         super().close()
+
+
+# --- the emulated CiA 402 drive, frame by frame --------------------------------------------
+
+#: the emulated CiA 402 drive of tests/test_cia402_drive.py: wheel 0 of mecanum4_cia402, node 1, and its COB-IDs
+CIA402_CFG = ROOT / "configs" / "mecanum4_cia402.yaml"
+CIA402_NODE = 1
+(CIA402_HB, CIA402_SDO_RX, CIA402_SDO_TX, CIA402_TPDO1, CIA402_TPDO2, CIA402_RPDO1,
+ CIA402_EMCY) = 0x701, 0x601, 0x581, 0x181, 0x281, 0x201, 0x081
+
+
+def can_frame(can_id: int, data: bytes = b"") -> can.Message:
+    return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+
+
+class Cia402DriveRig:
+    """One emulated drive (wheel 0, node 1) stepped at 1 kHz; `step(*frames)` delivers frames,
+    polls and ticks; `sent(id)` lists what the drive sent with that id."""
+
+    def __init__(self, *sets: str):
+        self.cfg = load_robot(CIA402_CFG, list(sets))
+        self.bus = RecordingBus()
+        self.motor = FirstOrderMotor.from_motor(self.cfg.wheel_motor(0))
+        self.drv = MotorDriver(self.cfg, 0, self.bus, self.motor)
+        self.wire = self.drv.wire
+        self.t = 0.0
+        self.log: list[can.Message] = []
+
+    def step(self, *frames: can.Message, n: int = 1) -> None:
+        for k in range(n):
+            self.bus.inject(*(frames if k == 0 else ()))
+            self.motor.step(0.001)
+            self.drv.poll(self.t)
+            self.drv.tick(self.t)
+            self.log += self.bus.take()
+            self.t = round(self.t + 0.001, 9)
+
+    def sent(self, can_id: int) -> list[can.Message]:
+        return [m for m in self.log if m.arbitration_id == can_id]
+
+    def sdo_write(self, index: int, sub: int, data: bytes) -> bytes:
+        cmd = 0x23 | ((4 - len(data)) << 2)
+        self.step(can_frame(CIA402_SDO_RX, struct.pack("<BHB", cmd, index, sub) + data.ljust(4, b"\0")))
+        return bytes(self.sent(CIA402_SDO_TX)[-1].data)
+
+    def sdo_read(self, index: int, sub: int = 0) -> int:
+        self.step(can_frame(CIA402_SDO_RX, struct.pack("<BHB4x", 0x40, index, sub)))
+        r = bytes(self.sent(CIA402_SDO_TX)[-1].data)
+        assert r[0] & 0xE0 == 0x40, f"SDO upload 0x{index:04X}:{sub} answered {r.hex()}"
+        return struct.unpack_from("<I", r, 4)[0]
+
+    def start(self) -> None:
+        self.step(can_frame(0, bytes((0x01, CIA402_NODE))))
+
+    def rpdo(self, cw: int, velocity: int = 0) -> None:
+        self.step(can_frame(CIA402_RPDO1, struct.pack("<Hi", cw, velocity)))
+
+    def sync(self, n: int = 1) -> None:
+        for _ in range(n):
+            self.step(can_frame(0x080))
+
+    def statusword(self) -> int:
+        return struct.unpack_from("<H", self.sent(CIA402_TPDO1)[-1].data)[0]

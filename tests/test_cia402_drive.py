@@ -8,74 +8,21 @@ from __future__ import annotations
 import struct
 import threading
 
-import can
 import pytest
-from fakes import FirstOrderMotor, RecordingBus
 
-from holocart.firmware.config import load_robot
-from holocart.firmware.driver.node import MotorDriver
 from holocart.firmware.errors import ProtocolError
 from holocart.firmware.profiles.cia402 import objects as o
 from holocart.firmware.profiles.cia402.driver import NoThreadsNetwork
 from holocart.firmware.profiles.cia402.objects import State
 
-CFG = "configs/mecanum4_cia402.yaml"
-NODE = 1
-HB, SDO_RX, SDO_TX, TPDO1, TPDO2, RPDO1, EMCY = 0x701, 0x601, 0x581, 0x181, 0x281, 0x201, 0x081
+from rigs import CIA402_EMCY as EMCY
+from rigs import CIA402_HB as HB
+from rigs import CIA402_RPDO1 as RPDO1
+from rigs import CIA402_TPDO1 as TPDO1
+from rigs import CIA402_TPDO2 as TPDO2
+from rigs import Cia402DriveRig as Rig
+from rigs import can_frame as msg
 
-
-def msg(can_id: int, data: bytes = b"") -> can.Message:
-    return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
-
-
-class Rig:
-    """One emulated drive (wheel 0, node 1) stepped at 1 kHz; `step(*frames)` delivers frames,
-    polls and ticks; `sent(id)` lists what the drive sent with that id."""
-
-    def __init__(self, *sets: str):
-        self.cfg = load_robot(CFG, list(sets))
-        self.bus = RecordingBus()
-        self.motor = FirstOrderMotor.from_motor(self.cfg.wheel_motor(0))
-        self.drv = MotorDriver(self.cfg, 0, self.bus, self.motor)
-        self.wire = self.drv.wire
-        self.t = 0.0
-        self.log: list[can.Message] = []
-
-    def step(self, *frames: can.Message, n: int = 1) -> None:
-        for k in range(n):
-            self.bus.inject(*(frames if k == 0 else ()))
-            self.motor.step(0.001)
-            self.drv.poll(self.t)
-            self.drv.tick(self.t)
-            self.log += self.bus.take()
-            self.t = round(self.t + 0.001, 9)
-
-    def sent(self, can_id: int) -> list[can.Message]:
-        return [m for m in self.log if m.arbitration_id == can_id]
-
-    def sdo_write(self, index: int, sub: int, data: bytes) -> bytes:
-        cmd = 0x23 | ((4 - len(data)) << 2)
-        self.step(msg(SDO_RX, struct.pack("<BHB", cmd, index, sub) + data.ljust(4, b"\0")))
-        return bytes(self.sent(SDO_TX)[-1].data)
-
-    def sdo_read(self, index: int, sub: int = 0) -> int:
-        self.step(msg(SDO_RX, struct.pack("<BHB4x", 0x40, index, sub)))
-        r = bytes(self.sent(SDO_TX)[-1].data)
-        assert r[0] & 0xE0 == 0x40, f"SDO upload 0x{index:04X}:{sub} answered {r.hex()}"
-        return struct.unpack_from("<I", r, 4)[0]
-
-    def start(self) -> None:
-        self.step(msg(0, bytes((0x01, NODE))))
-
-    def rpdo(self, cw: int, velocity: int = 0) -> None:
-        self.step(msg(RPDO1, struct.pack("<Hi", cw, velocity)))
-
-    def sync(self, n: int = 1) -> None:
-        for _ in range(n):
-            self.step(msg(0x080))
-
-    def statusword(self) -> int:
-        return struct.unpack_from("<H", self.sent(TPDO1)[-1].data)[0]
 
 
 def test_exactly_one_boot_up_then_pre_operational_heartbeats_at_the_producer_time():
