@@ -75,16 +75,19 @@ def static_budget(cfg: Any, proto: Any = None) -> Budget:
     `drivers.protocol` odrive, the host frames from holocart.dbc and the axes' frames from
     ODrive's DBC, see _odrive_rows)."""
     odrive = proto is None and getattr(cfg.drivers, "protocol", "holocart") == "odrive"
+    dji = proto is None and getattr(cfg.drivers, "protocol", "holocart") == "dji"
     if proto is None:
         from holocart.bus.hostframes import holocart_protocol, host_protocol
 
         base = cfg.host_id_base
-        proto = host_protocol(base) if odrive else holocart_protocol(base)
+        proto = host_protocol(base) if odrive or dji else holocart_protocol(base)
     rows, events = _dbc_rows(cfg, proto)
     if odrive:
         more, ev = _odrive_rows(cfg)
         rows += more
         events += ev
+    if dji:
+        rows += _dji_rows(cfg)
     return _budget(cfg, rows, events)
 
 
@@ -154,6 +157,21 @@ def _odrive_rows(cfg: Any) -> tuple[list[BudgetRow], list[str]]:
     return rows, list(_ODRIVE_EVENTS)
 
 
+def _dji_rows(cfg: Any) -> list[BudgetRow]:
+    """DJI ESCs: the controller's command frames (0x200, and 0x1FF for ESC ids 5-8) every tick,
+    every ESC's feedback at drivers.dji.feedback_hz."""
+    from holocart.bus import djiesc
+
+    esc = cfg.drivers.dji.esc
+    bitrate = int(cfg.bus.bitrate)
+    ids = sorted(w.node_id for w in cfg.wheels)
+    cmds = sorted({djiesc.command_codec(esc, i).frame_id: djiesc.command_codec(esc, i) for i in ids}.items())
+    return [_row("Command", [c for _, c in cmds], float(cfg.controller.loop_rate_hz), "controller.loop_rate_hz",
+                 bitrate),
+            _row("Feedback", [djiesc.feedback_codec(esc, i) for i in ids], float(cfg.drivers.dji.feedback_hz),
+                 "drivers.dji.feedback_hz", bitrate)]
+
+
 def fitting_rate_hz(budget: Budget, source: str, pct: float) -> float:
     """The highest rate of the rows set by `source` (e.g. controller.loop_rate_hz) that keeps the
     worst-case load at or below `pct` with every other row as it is (0: nothing fits)."""
@@ -167,7 +185,9 @@ def fitting_rate_hz(budget: Budget, source: str, pct: float) -> float:
 
 def _budget(cfg: Any, rows: list[BudgetRow], events: list[str]) -> Budget:
     odrive = getattr(cfg.drivers, "protocol", "holocart") == "odrive"
-    setpoints = "Set_Input_Vel per axis" if odrive else cfg.bus.protocol.setpoints
+    dji = getattr(cfg.drivers, "protocol", "holocart") == "dji"
+    setpoints = ("Set_Input_Vel per axis" if odrive else "DJI currents (0x200/0x1FF) per tick" if dji
+                 else cfg.bus.protocol.setpoints)
     bitrate = int(cfg.bus.bitrate)
     rows.sort(key=lambda r: min(r.ids))
     best_bps = sum(r.frames_per_s * r.best_bits for r in rows)

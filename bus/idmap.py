@@ -56,6 +56,20 @@ def _driver_claims(cfg: Any) -> list[Claim]:
         lo, hi = cansimple.block(cansimple.BROADCAST_NODE)
         out.append(Claim("reserved", lo, hi, "ODrive broadcast node 0x3F (address discovery)"))
         return out
+    if cfg.drivers.protocol == "dji":
+        from holocart.bus import djiesc
+
+        esc = cfg.drivers.dji.esc
+        cmds: dict[int, str] = {}
+        for i, w in enumerate(cfg.wheels):
+            c = djiesc.command_codec(esc, w.node_id)
+            cmds[c.frame_id] = c.name
+            f = djiesc.feedback_codec(esc, w.node_id)
+            out.append(Claim("drivers", f.frame_id, f.frame_id, f"DJI {f.name} (ESC {w.node_id}, {w.name})",
+                             ("wheels", i, "node_id")))
+        for fid, name in cmds.items():
+            out.append(Claim("drivers", fid, fid, f"DJI {name} (currents)", ("drivers", "protocol")))
+        return out
     from holocart.bus.codec import protocol
 
     p = protocol()

@@ -230,6 +230,7 @@ class StopModes(ConfigModel):
 STOP_MODE_DEFAULTS: dict[str, dict[str, str]] = {
     "holocart": {"estop": "ramp", "command": "ramp", "watchdog": "ramp", "loop": "ramp"},
     "odrive": {"estop": "coast", "command": "coast", "watchdog": "coast", "loop": "coast"},
+    "dji": {"estop": "coast", "command": "coast", "watchdog": "coast", "loop": "coast"},
 }
 
 Period_ms = Annotated[int, Field(ge=0, le=65_535)]     # a cyclic message period in ms, 0 = off
@@ -277,10 +278,45 @@ class OdriveConfig(ConfigModel):
         return self
 
 
+class DjiConfig(ConfigModel):
+    """DJI RoboMaster C620 / C610 ESCs (drivers.protocol dji): the emulated ESCs, and the velocity
+    loop the controller closes around them (an ESC takes a current; it has no velocity loop)."""
+
+    esc: Literal["c620", "c610"] = "c620"       # c620: 16384 = 20 A (M3508); c610: 10000 = 10 A (M2006)
+    feedback_hz: Rate = 1000.0                  # Feedback_n (0x200 + id) rate; DJI's ESCs send 1 kHz
+    #: the gearbox the controller converts rotor angles and speeds with (the chassis code's
+    #: constant, e.g. "3591/187" for the M3508 P19); None: motor.gear_ratio, the plant's
+    gear_ratio: Annotated[float, Field(ge=0.1, le=1000.0)] | None = None
+    #: what an emulated ESC does when command frames stop (DJI does not publish it: not verified):
+    #: hold the last current, or zero it once no command came for silence_timeout_s
+    on_silence: Literal["hold", "zero"] = "zero"
+    silence_timeout_s: Timeout = 0.1
+    #: an ESC started after time 0 (a reboot) sends nothing and drives nothing for this long
+    boot_s: Annotated[float, Field(ge=0.0, le=60.0)] = 0.2
+    #: the controller's velocity PI per wheel (rotor speed -> current), at the wheel
+    velocity_kp_nm_s_per_rad: Annotated[float, Field(ge=0.0, le=1000.0)] = 0.8
+    velocity_ki_nm_per_rad: Annotated[float, Field(ge=0.0, le=100_000.0)] = 8.0
+    #: e-stop: the controller brakes every wheel along drivers.stop_ramp_rad_s2, then sends zero
+    #: currents (true), or zero currents at once (false: the wheels coast)
+    estop_ramp: bool = True
+
+    @field_validator("gear_ratio", mode="before")
+    @classmethod
+    def _fraction(cls, v: Any) -> Any:
+        # "3591/187": the M3508's ratio as DJI gives it
+        if isinstance(v, str) and v.count("/") == 1:
+            a, b = v.split("/")
+            try:
+                return float(a) / float(b)
+            except (ValueError, ZeroDivisionError):
+                raise ValueError(f"a ratio N/D of two numbers, got {v!r}") from None
+        return v
+
+
 class DriversConfig(ConfigModel):
     """Motor drivers (one per wheel): velocity loop, watchdog, fault thresholds, transmit rates."""
 
-    protocol: Literal["holocart", "odrive"] = "holocart"   # the wire the drivers (and the controller) speak
+    protocol: Literal["holocart", "odrive", "dji"] = "holocart"   # the wire the drivers (and the controller) speak
     loop_rate_hz: Rate = 1000.0
     velocity_kp_nm_s_per_rad: Annotated[float, Field(ge=0.0, le=1000.0)] = 0.5
     velocity_ki_nm_per_rad: Annotated[float, Field(ge=0.0, le=100_000.0)] = 5.0
@@ -296,6 +332,7 @@ class DriversConfig(ConfigModel):
     heartbeat_rate_hz: Rate = 10.0
     auto_enable: bool = False
     odrive: OdriveConfig = OdriveConfig()   # drivers.protocol odrive only
+    dji: DjiConfig = DjiConfig()            # drivers.protocol dji only
 
     @model_validator(mode="before")
     @classmethod
@@ -320,7 +357,7 @@ MAX_HOST_ID_BASE = 0x7FF - 0x302
 #: 38, 46 and 62, which robots numbering their axes from 0 do not reach, clear of the broadcast
 #: block 0x7E0..0x7FF. A robot using one of those node ids sets another base (`holocart check`
 #: and loading the config refuse a collision).
-HOST_ID_BASE_DEFAULT = {"holocart": 0, "odrive": 0x4C0}
+HOST_ID_BASE_DEFAULT = {"holocart": 0, "odrive": 0x4C0, "dji": 0}   # dji: 0x1FF..0x208 are clear of holocart.dbc's
 
 class ProtocolConfig(ConfigModel):
     """Wire-protocol choices (the frames themselves live in bus/holocart.dbc)."""
@@ -464,6 +501,12 @@ class RobotConfig(ConfigModel):
         return self
 
     @model_validator(mode="after")
+    def _dji(self) -> "RobotConfig":
+        if self.drivers.protocol == "dji":
+            check_dji(self)
+        return self
+
+    @model_validator(mode="after")
     def _plant_step(self) -> "RobotConfig":
         # the drivers sample the plant once per period: a longer step holds the wheel speeds
         # still over several driver ticks and the velocity loops go unstable
@@ -529,9 +572,47 @@ class _GeometryError(FieldError):
 ODRIVE_NODE_IDS = range(0, 0x3F)
 
 
+def dji_top_rotor_rev_s(cfg: RobotConfig, slot: int) -> float:
+    """The fastest a wheel's rotor turns (rev/s): the larger of its motor's free speed and the
+    controller's wheel-speed limit, through the gearbox."""
+    m = cfg.wheel_motor(slot)
+    return max(m.free_speed_rad_s, cfg.controller.max_wheel_speed_rad_s) * m.gear_ratio / (2.0 * math.pi)
+
+
+def check_dji(cfg: RobotConfig) -> None:
+    """What DJI ESCs need: the rotor's 13-bit angle as the encoder, the feedback within the ESC's
+    loop rate, and less than half a rotor turn between two feedback frames at the top speed
+    (the host unwraps multi-turn positions from the angle alone)."""
+    d = cfg.drivers
+    for i, w in enumerate(cfg.wheels):
+        m = cfg.wheel_motor(i)
+        if m.encoder_cpr != 8192 or m.encoder_at != "motor":
+            where = ("wheels", i, "motor") if w.motor.model_dump(exclude_none=True) else ("motor",)
+            raise FieldError(where, f"a DJI ESC reports the rotor angle in 13 bits: encoder_cpr must be 8192 "
+                                    f"at the motor, got {m.encoder_cpr} at the {m.encoder_at}")
+    if d.dji.feedback_hz > d.loop_rate_hz * (1 + 1e-9):
+        raise FieldError(("drivers", "dji", "feedback_hz"),
+                         f"must be <= drivers.loop_rate_hz {d.loop_rate_hz:g} (the ESC sends from its loop), "
+                         f"got {d.dji.feedback_hz:g}")
+    slot = max(range(len(cfg.wheels)), key=lambda s: dji_top_rotor_rev_s(cfg, s))
+    top = dji_top_rotor_rev_s(cfg, slot)
+    need = 2.0 * top
+    if not d.dji.feedback_hz > need:
+        raise FieldError(("drivers", "dji", "feedback_hz"),
+                         f"{d.dji.feedback_hz:g} Hz cannot unwrap the rotor angle: wheel {cfg.wheels[slot].name}'s "
+                         f"rotor turns up to {top:.1f} rev/s ({top * 60:.0f} rpm), {top / d.dji.feedback_hz:.2f} turns "
+                         f"between frames; needs > {need:.0f} Hz (less than half a turn)")
+
+
 def check_node_ids(wheels: list[WheelConfig], protocol: str) -> None:
     """Every wheel's node id must have frames in the drivers' protocol: holocart.dbc's per-node
     frames (1..8), ODrive's 0..62."""
+    if protocol == "dji":
+        for i, w in enumerate(wheels):
+            if not 1 <= w.node_id <= 8:
+                raise _GeometryError(("wheels", i, "node_id"),
+                                     f"node id {w.node_id} is not a DJI ESC id (1..8, set with the ESC's button)")
+        return
     if protocol == "odrive":
         for i, w in enumerate(wheels):
             if w.node_id not in ODRIVE_NODE_IDS:

@@ -39,7 +39,7 @@ class SpeedEstimator:
                  "_raw", "count", "speed", "err", "_alpha", "_alpha_dt", "_hist", "_eps", "_closed",
                  "_ref_v0", "_ref_v1", "_seg")
 
-    def __init__(self, counter_bits: int, counts_per_rev: int, sign: int, window: int, filter_hz: float,
+    def __init__(self, counter_bits: int, counts_per_rev: float, sign: int, window: int, filter_hz: float,
                  period_s: float, raw0: int):
         self.rad_per_count = 2.0 * math.pi / counts_per_rev
         self.window = int(window)

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from holocart.firmware.config import RobotConfig
 from holocart.firmware.profiles.base import DriverClient, DriverWire, HostWire
+from holocart.firmware.profiles.dji.client import DjiDriverClient
+from holocart.firmware.profiles.dji.esc import DjiEscWire
 from holocart.firmware.profiles.holocart.client import HolocartDriverClient
 from holocart.firmware.profiles.holocart.driver import HolocartDriverWire
 from holocart.firmware.profiles.holocart.host import HolocartHostWire
@@ -21,9 +23,11 @@ __all__ = ["DRIVER_WIRES", "DRIVER_CLIENTS", "driver_wire", "driver_client", "ho
            "DriverWire", "DriverClient", "HostWire"]
 
 #: drivers.protocol -> the emulated driver's profile
-DRIVER_WIRES: dict[str, type[DriverWire]] = {"holocart": HolocartDriverWire, "odrive": OdriveDriverWire}
+DRIVER_WIRES: dict[str, type[DriverWire]] = {"holocart": HolocartDriverWire, "odrive": OdriveDriverWire,
+                                             "dji": DjiEscWire}
 #: drivers.protocol -> the controller's client for such drivers
-DRIVER_CLIENTS: dict[str, type[DriverClient]] = {"holocart": HolocartDriverClient, "odrive": OdriveDriverClient}
+DRIVER_CLIENTS: dict[str, type[DriverClient]] = {"holocart": HolocartDriverClient, "odrive": OdriveDriverClient,
+                                                 "dji": DjiDriverClient}
 
 
 def driver_wire(cfg: RobotConfig) -> type[DriverWire]:
