@@ -14,7 +14,9 @@ velocity PI with feed-forward and anti-windup (holocart.firmware.driver.velocity
   speed); DISABLE opens them: zero currents. E-stop (`drivers.dji.estop_ramp`, the default):
   every wheel brakes along `drivers.stop_ramp_rad_s2` from its speed, and once every wheel is at
   rest the currents are zero until RESET (CLEAR_ERRORS) or ENABLE; without it, zero currents at
-  once (the wheels coast). QUICK_STOP (an id clash): the same ramp, then zero currents.
+  once (the wheels coast). QUICK_STOP (an id clash): the same ramp, then the loops hold the controller's
+  setpoints (zero in FAULT): another node's command frames only reach an ESC until the next
+  0x200 of the controller (a DJI ESC obeys every master), which the closed loops then oppose.
 - In: ``Feedback_<id>``. Every frame's 13-bit angle is differenced against the last one into a
   multi-turn count (modulo 8192, i.e. a jump of more than half a turn is a wrap): that is the
   odometry's position. A gap between two frames longer than the unwrap can bridge at the top
@@ -44,6 +46,7 @@ from holocart.firmware.driver.lifecycle import DriverState
 from holocart.firmware.driver.monitors import FaultMonitors
 from holocart.firmware.driver.stop_ramp import StopRamp
 from holocart.firmware.driver.velocity_pi import VelocityPI
+from holocart.firmware.model.dynamics import STANDARD_GRAVITY
 from holocart.firmware.profiles.dji.units import RotorUnits
 
 if TYPE_CHECKING:
@@ -139,20 +142,24 @@ class DjiDriverClient:
 
     @staticmethod
     def setpoint_messages(cfg: RobotConfig, slots: list[int], speed_rad_s: float) -> list[can.Message]:
-        """A rogue node's command frames for these wheels: on a DJI bus a setpoint is a current,
-        here the one the controller's Kp would command from standstill towards `speed_rad_s`
-        (clamped to the motor's current limit); other ESCs of the frame get 0."""
+        """A rogue node's command frames for these wheels (other ESCs of a frame get 0). A DJI
+        frame carries no speed, only a current: here the one a node without a velocity loop
+        sends to keep a wheel rolling at `speed_rad_s`, the controller model's rolling-resistance
+        torque of the wheel (M·g/N·η, signed), clamped to the motor's current limit."""
         esc = cfg.drivers.dji.esc
+        m = cfg.controller.model
+        mass = cfg.chassis.mass_kg if m.mass_kg is None else m.mass_kg
+        eta = cfg.plant.rolling_resistance_m if m.rolling_resistance_m is None else m.rolling_resistance_m
+        roll_nm = mass * STANDARD_GRAVITY / len(cfg.wheels) * eta
         frames: dict[int, tuple[MessageCodec, list[float]]] = {}
-        kp = cfg.drivers.dji.velocity_kp_nm_s_per_rad
         for slot in slots:
             esc_id = cfg.wheels[slot].node_id
             c = djiesc.command_codec(esc, esc_id)
             _c, vals = frames.setdefault(c.frame_id, (c, [0.0] * len(c.signal_names)))
             u = RotorUnits(cfg, slot, controller=True)
-            amps = u.motor_a(kp * speed_rad_s)
+            amps = u.motor_a(math.copysign(roll_nm, speed_rad_s) if speed_rad_s else 0.0)
             vals[djiesc.command_slot(esc, esc_id)] = max(-u.current_limit_a, min(u.current_limit_a, amps))
-        return [c.message_seq(vals) for fid, (c, vals) in sorted(frames.items(), key=lambda kv: kv[0], reverse=True)]
+        return [c.message_seq(vals) for _fid, (c, vals) in sorted(frames.items())]
 
     def __init__(self, ctl: MotionController, cfg: RobotConfig):
         self.ctl = ctl
@@ -314,12 +321,15 @@ class DjiDriverClient:
             self.currents[slot] = u.sign * amps
         if done and closed:
             self._stop = None
-            self._open()
             self.stops.append((now, stop or ""))
-            log.info("%s: wheels at rest after the %s: zero currents", self.ctl.name, stop)
-            for slot in range(len(self.turns)):
-                i_cmd[slot] = 0.0
-                self.currents[slot] = 0.0
+            if stop == _ESTOP:
+                self._open()
+                log.info("%s: wheels at rest after the e-stop: zero currents", self.ctl.name)
+                for slot in range(len(self.turns)):
+                    i_cmd[slot] = 0.0
+                    self.currents[slot] = 0.0
+            else:   # a quick stop: the loops hold the wheels at the controller's (zero) setpoints
+                log.info("%s: wheels at rest after the quick stop: holding them", self.ctl.name)
         ok = True
         send = self.ctl.send
         cur = self.currents
