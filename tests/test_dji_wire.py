@@ -183,3 +183,16 @@ def test_check_reports_four_feedback_and_one_command_frame_per_ms(capsys):
     # the same load on a 500 kbit/s bus does not fit: refused
     with pytest.raises(ConfigError, match="worst-case load"):
         load_robot(CONFIG, ["bus.bitrate=500000"])
+
+
+def test_the_readmes_dji_frame_table_is_what_holocart_dbc_prints(capsys):
+    import re
+
+    readme = (ROOT / "README.md").read_text()
+    section = readme[readme.index("### DJI RoboMaster C620 / C610"):]
+    block = re.findall(r"```text\n(.*?)```", section, flags=re.S)[0]
+    assert main(["dbc", "--dbc", str(djiesc.dbc_path("c620"))]) == 0
+    printed = {line.rstrip() for line in capsys.readouterr().out.splitlines()}
+    lines = [line.rstrip() for line in block.splitlines() if line.strip()]
+    assert len(lines) >= 8
+    assert [line for line in lines if line not in printed] == []

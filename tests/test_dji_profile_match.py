@@ -1,0 +1,48 @@
+"""The DJI profile against the holocart profile on the same chassis: the velocity loop moved from
+the drivers into the controller (the same estimator and PI, the same gains), with a current loop
+of 1 ms in between, so tracking, odometry and the path the robot drives must agree closely."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from holocart.sim.cli.main import main
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "mecanum4_dji.yaml"
+SCENARIO = ROOT / "configs" / "scenarios" / "square.yaml"
+#: the same PI in the holocart drivers as in the DJI controller
+HOLOCART = ["--set", "drivers.protocol=holocart", "--set", "drivers.velocity_kp_nm_s_per_rad=1.5",
+            "--set", "drivers.velocity_ki_nm_per_rad=15"]
+
+
+def _run(tmp: Path, name: str, extra: list[str]) -> tuple[dict, list[dict]]:
+    out = tmp / name
+    assert main(["run", str(CONFIG), "--scenario", str(SCENARIO), "--out", str(out), "--no-plot", "--seed", "0",
+                 *extra]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    with open(out / "telemetry.csv") as f:
+        rows = list(csv.DictReader(f))
+    return summary, rows
+
+
+@pytest.mark.slow
+def test_tracking_odometry_and_path_agree_with_the_holocart_profile(tmp_path, capsys):
+    dji, dji_rows = _run(tmp_path, "dji", [])
+    ref, ref_rows = _run(tmp_path, "holocart", HOLOCART)
+    capsys.readouterr()
+    assert dji["nodes"]["controller"]["rx"] > ref["nodes"]["controller"]["rx"]   # (1 kHz feedback vs 500 Hz)
+    for a, b in zip(dji["phases"], ref["phases"]):
+        assert a["phase"] == b["phase"]
+        assert a["twist_error"] < 0.005 and b["twist_error"] < 0.005
+        assert a["achieved"] == pytest.approx(b["achieved"], abs=0.002), a["phase"]
+        assert a["odometry_error_m"] < 0.005
+    # the path: the truth poses at every telemetry sample within 5 mm of each other
+    assert len(dji_rows) == len(ref_rows)
+    worst = max(((float(a["true_x"]) - float(b["true_x"])) ** 2 + (float(a["true_y"]) - float(b["true_y"])) ** 2) ** 0.5
+                for a, b in zip(dji_rows, ref_rows))
+    assert worst < 0.005
