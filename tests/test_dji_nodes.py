@@ -366,3 +366,18 @@ def test_another_node_sending_0x200_is_an_id_clash():
     r.bus.inject(command(1, 3.0))
     r.step(1)
     assert r.ctl.state_name == "FAULT" and "id_clash" in r.ctl.faults
+
+
+def test_frames_of_the_wrong_length_are_counted_and_change_nothing():
+    drv, port, bus = esc(1)
+    short = command(2, 5.0)
+    short.data = short.data[:4]
+    short.dlc = 4
+    run(drv, port, 0.0, 0.003, [short])
+    assert drv.rejected["bad_dlc"] == 1 and port.commanded_a == 0.0
+    r = Rig()
+    fb = djiesc.feedback_codec("c620", 1).message_seq([5, 0, 0.0, 25])
+    fb.data, fb.dlc = fb.data[:6], 6
+    r.bus.inject(fb)
+    r.step(1)
+    assert r.ctl.rejected["bad_dlc"] == 1 and r.ctl.feedback.count[0] == 1   # (the rig's own frame only)

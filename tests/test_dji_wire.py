@@ -162,7 +162,10 @@ def test_check_refuses_a_feedback_rate_that_cannot_unwrap_the_rotor_at_top_speed
     assert "\n" not in err and "drivers.dji.feedback_hz" in err and "cannot unwrap" in err
     assert "1.54 turns between frames" in err and "needs > 308 Hz" in err
     assert main(["check", str(CONFIG), "--set", "drivers.dji.feedback_hz=320"]) == 0
-    capsys.readouterr()
+    out = capsys.readouterr().out
+    assert "DJI rotor angle: 0.482 rotor turns between feedback frames" in out and "above 308 Hz" in out
+    assert main(["check", str(CONFIG)]) == 0
+    assert "0.154 rotor turns between feedback frames" in capsys.readouterr().out
 
 
 def test_check_reports_four_feedback_and_one_command_frame_per_ms(capsys):

@@ -53,6 +53,13 @@ def report(cfg: RobotConfig) -> dict:
     if cfg.drivers.protocol == "odrive" and high:
         warnings.append(f"ODrive node ids {', '.join(map(str, high))} > 7: ODrive's DBC (and PyPI odrive-can's "
                         "ODriveCAN) enumerate axes 0..7 only; decode other ids with cantools' frame_id_mask=0x1F")
+    dji = None
+    if cfg.drivers.protocol == "dji":
+        from holocart.firmware.config import dji_top_rotor_rev_s
+
+        rotor = max(dji_top_rotor_rev_s(cfg, i) for i in range(len(cfg.wheels)))
+        dji = {"top_rotor_rev_s": rotor, "feedback_hz": cfg.drivers.dji.feedback_hz,
+               "turns_between_frames": rotor / cfg.drivers.dji.feedback_hz, "min_feedback_hz": 2.0 * rotor}
     return {
         "config": cfg.name,
         "description": cfg.description,
@@ -69,6 +76,7 @@ def report(cfg: RobotConfig) -> dict:
         "bus_budget": dataclasses.asdict(budget),
         "id_map": dataclasses.asdict(id_map(cfg)),
         "warnings": warnings,
+        "dji_unwrap": dji,
     }
 
 
@@ -93,6 +101,11 @@ def format_report(r: dict, budget_text: str) -> str:
               f"worst direction {r['worst_direction']['angle_deg']:+.1f}° at "
               f"{r['worst_direction']['speed_m_s']:.3f} m/s; best {r['best_direction']['angle_deg']:+.1f}° at "
               f"{r['best_direction']['speed_m_s']:.3f} m/s", "", budget_text]
+    u = r.get("dji_unwrap")
+    if u:
+        lines.append(f"DJI rotor angle: {u['turns_between_frames']:.3f} rotor turns between feedback frames at the top "
+                     f"speed ({u['top_rotor_rev_s']:.1f} rev/s, {u['feedback_hz']:g} Hz); unwrapping needs < 0.5, "
+                     f"i.e. feedback above {u['min_feedback_hz']:.0f} Hz")
     for w in r["warnings"]:
         if f"warning: {w}" not in budget_text:  # the budget table prints its own
             lines.append(f"warning: {w}")
