@@ -46,3 +46,31 @@ def test_tracking_odometry_and_path_agree_with_the_holocart_profile(tmp_path, ca
     worst = max(((float(a["true_x"]) - float(b["true_x"])) ** 2 + (float(a["true_y"]) - float(b["true_y"])) ** 2) ** 0.5
                 for a, b in zip(dji_rows, ref_rows))
     assert worst < 0.005
+
+
+@pytest.mark.slow
+def test_a_full_current_spoofer_is_detected_and_fought_but_moves_the_wheels_between_frames(tmp_path, capsys):
+    """The DJI bus's known limit: every ESC obeys every 0x200, so another node's 20 A frames drive
+    the wheels until the controller's next frame. The controller latches FAULT at the first one,
+    brakes and holds the wheels at zero; the robot jitters but does not run away, and rests once
+    the spoofer stops."""
+    scenario = tmp_path / "spoof20a.yaml"
+    scenario.write_text(
+        "name: spoof20a\n"
+        "description: 20 A for ESCs 1 and 2 in 0x200 from another node at 100 Hz for 1.5 s from 2 s\n"
+        "phases:\n  - {name: drive, for_s: 4.5, twist: [0.4, 0.0, 0.0]}\n"
+        "events:\n  - {at_s: 2.0, do: inject, frame_id: 0x200, data: '4000400000000000', period_s: 0.01, for_s: 1.5}\n"
+        "expect:\n  - {name: latched at once, at_s: 2.01, controller_state: FAULT}\n"
+        "  - {name: at rest once the spoofer stops, wheels_stopped_within_ms: 1800, after: 0}\n")
+    out = tmp_path / "run"
+    code = main(["run", str(CONFIG), "--scenario", str(scenario), "--out", str(out), "--no-plot", "--seed", "0"])
+    capsys.readouterr()
+    summary = json.loads((out / "summary.json").read_text())
+    assert code == 0, summary["expectations"]
+    with open(out / "telemetry.csv") as f:
+        rows = [r for r in csv.DictReader(f) if 2.6 <= float(r["t"]) <= 3.5]
+    speeds = [abs(float(r[k])) for r in rows for k in r if k.startswith("true_wheel_speeds")]
+    assert max(speeds) > 0.05          # the spoofed frames do move the wheels (the limit) ...
+    assert max(speeds) < 1.0           # ... but the loops hold them near zero (0.42 rad/s at worst)
+    x = [float(r["true_x"]) for r in rows]
+    assert max(x) - min(x) < 0.005     # the robot does not run away
