@@ -36,8 +36,8 @@ wheels:
 controller:
   loop_rate_hz: 1000            # one 0x200 frame per tick, as DJI's chassis task sends them
   max_wheel_speed_rad_s: 45.0   # 3.4 m/s (the no-load speed is 50.5 rad/s)
-  max_linear_speed_m_s: 3.0
-  max_angular_speed_rad_s: 6.0
+  max_linear_speed_m_s: 1.2     # (the limiter's: the wheels would allow 3.4 m/s)
+  max_angular_speed_rad_s: 4.0
   max_linear_accel_m_s2: 2.0
   max_angular_accel_rad_s2: 8.0
   stop_linear_decel_m_s2: 3.0
