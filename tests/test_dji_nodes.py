@@ -381,3 +381,13 @@ def test_frames_of_the_wrong_length_are_counted_and_change_nothing():
     r.bus.inject(fb)
     r.step(1)
     assert r.ctl.rejected["bad_dlc"] == 1 and r.ctl.feedback.count[0] == 1   # (the rig's own frame only)
+
+
+def test_a_c610_reads_its_current_on_the_c610_scale():
+    drv, port, bus = esc(1, "drivers.dji.esc=c610")
+    msg = command(2, 0.0, "c610")
+    msg.data = bytearray(msg.data[:2] + (2500).to_bytes(2, "big") + msg.data[4:])   # 2500 LSB
+    run(drv, port, 0.0, 0.002, [msg])
+    assert port.commanded_a == pytest.approx(2.5)     # (a C620 would read 2500 as 3.05 A)
+    fb = bus.decoded(djiesc.feedback_codec("c610", 2))
+    assert fb and fb[-1]["current"] == pytest.approx(port.measured_current(), abs=0.001)
