@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from holocart.firmware.config import RobotConfig
 from holocart.firmware.profiles.base import DriverClient, DriverWire, HostWire
+from holocart.firmware.profiles.dji.client import DjiDriverClient
+from holocart.firmware.profiles.dji.esc import DjiEscWire
 from holocart.firmware.profiles.holocart.client import HolocartDriverClient
 from holocart.firmware.profiles.holocart.driver import HolocartDriverWire
 from holocart.firmware.profiles.holocart.host import HolocartHostWire
@@ -24,10 +26,10 @@ __all__ = ["DRIVER_WIRES", "DRIVER_CLIENTS", "driver_wire", "driver_client", "ho
 
 #: drivers.protocol -> the emulated driver's profile
 DRIVER_WIRES: dict[str, type[DriverWire]] = {"holocart": HolocartDriverWire, "odrive": OdriveDriverWire,
-                                             "cia402": Cia402DriverWire}
+                                             "cia402": Cia402DriverWire, "dji": DjiEscWire}
 #: drivers.protocol -> the controller's client for such drivers
 DRIVER_CLIENTS: dict[str, type[DriverClient]] = {"holocart": HolocartDriverClient, "odrive": OdriveDriverClient,
-                                                 "cia402": Cia402DriverClient}
+                                                 "cia402": Cia402DriverClient, "dji": DjiDriverClient}
 
 
 def driver_wire(cfg: RobotConfig) -> type[DriverWire]:
