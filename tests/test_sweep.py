@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from sweep_tools import CONFIGS, ROOT, always_raises, counting, kill_once, write_sweep
@@ -181,8 +181,12 @@ def test_the_run_id_hashes_file_contents_overrides_seed_and_version(tmp_path, mo
 @given(st.recursive(st.none() | st.booleans() | st.integers(-10**9, 10**9)
                     | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=12),
                     lambda kids: st.lists(kids, max_size=4), max_leaves=8))
+@example("\x85")            # NEL, a line break to a YAML reader (PyYAML wrote it raw: read back as " ")
+@example(["a\u2028b", "é"])
 def test_an_axis_value_becomes_set_text_that_parses_back_to_it(v):
-    assert yaml.safe_load(yaml_text(v)) == v
+    text = yaml_text(v)
+    assert yaml.safe_load(text) == v
+    assert not any(c in text for c in "\n\r\x85\u2028\u2029"), repr(text)   # one line
 
 
 BAD_SPECS = [

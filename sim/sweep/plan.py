@@ -58,11 +58,16 @@ def holocart_version() -> str:
 def yaml_text(v: Any) -> str:
     """`v` as the YAML text of a `--set PATH=VALUE`, on one line: what PyYAML's own emitter writes
     (so it parses back to `v`: 1e-05 keeps its '.0', '12' stays a string, odd characters are
-    escaped)."""
-    text = yaml.safe_dump(v, default_flow_style=True, width=float("inf"), allow_unicode=True)
-    if text.endswith("\n...\n"):
-        text = text[:-4]
-    return text.rstrip("\n")
+    escaped). Non-ASCII characters stay as they are unless YAML would read one back as something
+    else (NEL, U+0085, and the line and paragraph separators are line breaks to a YAML reader)."""
+    for readable in (True, False):
+        text = yaml.safe_dump(v, default_flow_style=True, width=float("inf"), allow_unicode=readable)
+        if text.endswith("\n...\n"):
+            text = text[:-4]
+        text = text.rstrip("\n")
+        if not readable or (yaml.safe_load(text) == v and not any(c in text for c in "\x85\u2028\u2029")):
+            break
+    return text
 
 
 def shown_path(p: Path) -> str:
