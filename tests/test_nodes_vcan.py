@@ -42,7 +42,9 @@ LOOP_S = 1.0 / CFG.controller.loop_rate_hz
 FB_TIMEOUT_S = CFG.controller.feedback_timeout_s
 REPORT_TICKS = UML_REPORT_TICKS
 
-REL_TOL = 0.30              # odometry speed vs the commanded speed
+#: odometry along the commanded direction: at least this share of speed x wall time (a sign check
+#: with a margin: how much of the wall time the drivers' world ran is up to the host)
+MIN_PROGRESS = 0.25
 LATERAL_TOL_M = 0.03        # |cross-track| drift allowed (y when driving forward, x when sideways)
 #: an OdomPose is matched against the encoder positions on the wire in this window before it
 #: (the controller integrates the newest positions it has read; a stalled UML delays the reading)
@@ -113,7 +115,9 @@ def encoder_poses(cap: Capture) -> list[tuple[float, float, float, float]]:
 
 
 def check_odometry(cap: Capture, t0: float, t1: float, along: str, speed: float, across: str) -> None:
-    """OdomPose in (t0, t1): `along` grows at `speed` (±REL_TOL). Every OdomPose of the capture is
+    """OdomPose in (t0, t1): `along` moves the commanded way (how far in wall-clock time is the
+    host's doing: a stalled UML pauses the drivers' world, and the drivers' own speeds, in the
+    plant's time, are judged by check_feedback). Every OdomPose of the capture is
     the pose the encoder positions on the wire just before it imply (the heading to the wire's
     resolution, x and y to within what the heading explains). How straight the robot drove in real
     time is up to the host (a stalled UML yaws a sideways Mecanum robot): lockstep tests judge the
@@ -121,9 +125,9 @@ def check_odometry(cap: Capture, t0: float, t1: float, along: str, speed: float,
     poses = cap.decoded("OdomPose", t0, t1)
     assert len(poses) >= 2 and poses[-1][0] > poses[0][0], f"{len(poses)} OdomPose frames in ({t0:.3f}, {t1:.3f})"
     (ta, a), (tb, b) = poses[0], poses[-1]
-    rate = (b[along] - a[along]) / (tb - ta)
-    assert abs(rate - speed) <= REL_TOL * abs(speed), \
-        f"odometry {along} grew at {rate:.3f} m/s over {tb - ta:.2f} s, commanded {speed} m/s"
+    moved = (b[along] - a[along]) * (1.0 if speed > 0 else -1.0)
+    assert moved >= MIN_PROGRESS * abs(speed) * (tb - ta), \
+        f"odometry {along} moved {b[along] - a[along]:+.3f} m in {tb - ta:.2f} s, commanded {speed} m/s"
     enc = encoder_poses(cap)
     times = [e[0] for e in enc]
     lsb = {k: P["OdomPose"].signal(k).scale for k in ("x", "y", "heading")}
