@@ -9,14 +9,13 @@ fast the host is.
 
 from __future__ import annotations
 
-import shutil
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
+from rigs import holocart_cmd
 
 from holocart.firmware.config import load_robot
 from holocart.firmware.profiles.cia402.units import AxisUnits
@@ -29,14 +28,6 @@ SETS = ["drivers.loop_rate_hz=100", "plant.step_s=0.005", "motor.encoder_cpr=512
         "drivers.cia402.mode=profile_velocity"]
 DEADLINE_S = 30.0
 SLOW_S = 20.0
-
-
-def _holocart() -> list[str]:
-    here = Path(sys.executable).with_name("holocart")
-    if here.exists():
-        return [str(here)]
-    found = shutil.which("holocart")
-    return [found] if found else [sys.executable, "-m", "holocart.sim.cli.main"]
 
 
 def wait_for(pred, what: str, proc: subprocess.Popen) -> None:
@@ -53,7 +44,7 @@ def test_a_canopen_master_in_another_process_drives_an_emulated_drive_on_vcan0()
     canopen = pytest.importorskip("canopen")
     cfg = load_robot(CONFIG, SETS)
     args = [a for s in SETS for a in ("--set", s)]
-    proc = subprocess.Popen([*_holocart(), "drivers", str(CONFIG), "--bus", "socketcan:vcan0", *args,
+    proc = subprocess.Popen([*holocart_cmd(), "drivers", str(CONFIG), "--bus", "socketcan:vcan0", *args,
                              "--spin-us", "0", "--max-gap-ms", "20"], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     net = canopen.Network()

@@ -14,8 +14,6 @@ limit goes down with it.
 
 from __future__ import annotations
 
-import re
-import shutil
 import signal
 import struct
 import subprocess
@@ -25,7 +23,8 @@ from pathlib import Path
 
 import cantools
 import pytest
-from vcan_tools import can_utils
+from rigs import holocart_cmd
+from vcan_tools import can_utils, kill_all, read_candump
 
 pytestmark = pytest.mark.vcan
 
@@ -37,7 +36,6 @@ NODE_ARGS = [a for s in SETS for a in ("--set", s)] + ["--spin-us", "0", "--max-
 DEADLINE_S = 60.0
 AMPS = 3.0                     # asked of ESCs 1 and 2; ESCs 3 and 4 get -AMPS
 STREAM_S = 3.0
-LINE = re.compile(r"^\((?P<ts>\d+\.\d+)\)\s+\S+\s+(?P<id>[0-9A-Fa-f]{3})#(?P<data>[0-9A-Fa-f]*)\s*$")
 
 #: the client: what a chassis program's CAN task does, on the interface named on its command line
 CLIENT = r'''
@@ -61,24 +59,6 @@ print("done", sorted(seen))
 '''
 
 
-def _holocart() -> list[str]:
-    here = Path(sys.executable).with_name("holocart")
-    if here.exists():
-        return [str(here)]
-    found = shutil.which("holocart")
-    return [found] if found else [sys.executable, "-m", "holocart.sim.cli.main"]
-
-
-def _capture(path: Path) -> list[tuple[float, int, bytes]]:
-    out = []
-    for line in path.read_text(errors="replace").splitlines():
-        m = LINE.match(line)
-        assert m is not None or not line.strip(), f"unparsed candump line {line!r}"
-        if m is not None:
-            out.append((float(m["ts"]), int(m["id"], 16), bytes.fromhex(m["data"])))
-    return out
-
-
 def test_a_python_can_chassis_client_drives_the_emulated_c620s_on_vcan0(vcan_channel, tmp_path):
     from holocart.firmware.config import load_robot
 
@@ -92,7 +72,7 @@ def test_a_python_can_chassis_client_drives_the_emulated_c620s_on_vcan0(vcan_cha
         with open(cap_path, "wb") as out, open(logs["candump"], "wb") as err:
             procs["candump"] = subprocess.Popen([can_utils("candump"), "-L", vcan_channel], stdout=out, stderr=err)
         with open(logs["drivers"], "wb") as log:
-            procs["drivers"] = subprocess.Popen(_holocart() + ["drivers", str(CONFIG), "--bus", f"socketcan:{vcan_channel}"]
+            procs["drivers"] = subprocess.Popen(holocart_cmd() + ["drivers", str(CONFIG), "--bus", f"socketcan:{vcan_channel}"]
                                                 + NODE_ARGS, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
         with open(logs["client"], "wb") as log:
             procs["client"] = subprocess.Popen([sys.executable, str(script), vcan_channel, str(AMPS), str(STREAM_S)],
@@ -102,7 +82,7 @@ def test_a_python_can_chassis_client_drives_the_emulated_c620s_on_vcan0(vcan_cha
         t_quiet = time.monotonic()
 
         def zeroed() -> bool:          # every ESC's torque current back at 0 after the silence
-            frames = _capture(cap_path)
+            frames = read_candump(cap_path)
             t_last = max(t for t, fid, _d in frames if fid == 0x200)
             late = {fid: d for t, fid, d in frames if 0x201 <= fid <= 0x204 and t > t_last + 0.3}
             return len(late) == 4 and all(struct.unpack(">h", d[4:6])[0] == 0 for d in late.values())
@@ -115,12 +95,9 @@ def test_a_python_can_chassis_client_drives_the_emulated_c620s_on_vcan0(vcan_cha
         procs["candump"].send_signal(signal.SIGINT)
         procs["candump"].wait(timeout=10)
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        kill_all(procs)
 
-    frames = _capture(cap_path)
+    frames = read_candump(cap_path)
     db = cantools.database.load_file(str(ROOT / "bus" / "dji" / "dji-c620.dbc"), strict=True)
     cmds = [(t, d) for t, fid, d in frames if fid == 0x200]
     assert len(cmds) > 0.5 * STREAM_S * 100 and all(len(d) == 8 for _t, d in cmds)

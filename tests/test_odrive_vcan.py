@@ -12,8 +12,6 @@ every wait polls the capture against a generous deadline.
 
 from __future__ import annotations
 
-import re
-import shutil
 import signal
 import struct
 import subprocess
@@ -23,7 +21,8 @@ from pathlib import Path
 
 import pytest
 from odrive_rig import peer_db
-from vcan_tools import can_utils
+from rigs import holocart_cmd
+from vcan_tools import can_utils, kill_all, read_candump
 
 pytestmark = pytest.mark.vcan
 
@@ -36,7 +35,6 @@ NODE_ARGS = [a for s in SETS for a in ("--set", s)] + ["--spin-us", "0", "--max-
 DEADLINE_S = 60.0
 VEL = 3.0                     # turns/s asked of every axis (negative on the inverted wheels')
 #: a `candump -L` line, data or remote frame: "(1700000000.123456) vcan0 123#DEADBEEF" / "123#R"
-LINE = re.compile(r"^\((?P<ts>\d+\.\d+)\)\s+\S+\s+(?P<id>[0-9A-Fa-f]{3})#(?P<data>R\d?|[0-9A-Fa-f]*)\s*$")
 
 #: the client: ODrive's can_simple.py way, on the interface named on its command line
 CLIENT = r'''
@@ -77,27 +75,6 @@ print("done", sorted(armed))
 '''
 
 
-def _holocart() -> list[str]:
-    here = Path(sys.executable).with_name("holocart")
-    if here.exists():
-        return [str(here)]
-    found = shutil.which("holocart")
-    return [found] if found else [sys.executable, "-m", "holocart.sim.cli.main"]
-
-
-def _capture(path: Path) -> list[tuple[float, int, bytes | None]]:
-    """(kernel timestamp, id, data or None for a remote frame) of every captured frame."""
-    out = []
-    for line in path.read_text(errors="replace").splitlines():
-        m = LINE.match(line)
-        assert m is not None or not line.strip(), f"unparsed candump line {line!r}"
-        if m is None:
-            continue
-        d = m["data"]
-        out.append((float(m["ts"]), int(m["id"], 16), None if d.startswith("R") else bytes.fromhex(d)))
-    return out
-
-
 def test_a_python_can_client_drives_the_emulated_odrives_on_vcan0(vcan_channel, tmp_path):
     from holocart.firmware.config import load_robot
 
@@ -113,7 +90,7 @@ def test_a_python_can_client_drives_the_emulated_odrives_on_vcan0(vcan_channel, 
         with open(cap_path, "wb") as out, open(logs["candump"], "wb") as err:
             procs["candump"] = subprocess.Popen([can_utils("candump"), "-L", vcan_channel], stdout=out, stderr=err)
         with open(logs["drivers"], "wb") as log:
-            procs["drivers"] = subprocess.Popen(_holocart() + ["drivers", str(CONFIG), "--bus", f"socketcan:{vcan_channel}"]
+            procs["drivers"] = subprocess.Popen(holocart_cmd() + ["drivers", str(CONFIG), "--bus", f"socketcan:{vcan_channel}"]
                                                 + NODE_ARGS, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
         with open(logs["client"], "wb") as log:
             procs["client"] = subprocess.Popen([sys.executable, str(script), vcan_channel, ",".join(map(str, nodes)),
@@ -125,7 +102,7 @@ def test_a_python_can_client_drives_the_emulated_odrives_on_vcan0(vcan_channel, 
         # silence: wait (polling the capture) for every axis' heartbeat to show the watchdog's IDLE
         def disarmed() -> bool:
             last = {}
-            for _t, fid, data in _capture(cap_path):
+            for _t, fid, data in read_candump(cap_path):
                 if data is not None and fid & 0x1F == 0x01 and fid >> 5 in nodes:
                     last[fid >> 5] = struct.unpack("<IB", data[:5])
             return len(last) == 4 and all(v == (0x0100_0000, 1) for v in last.values())
@@ -138,12 +115,9 @@ def test_a_python_can_client_drives_the_emulated_odrives_on_vcan0(vcan_channel, 
         procs["candump"].send_signal(signal.SIGINT)
         procs["candump"].wait(timeout=10)
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        kill_all(procs)
 
-    frames = _capture(cap_path)
+    frames = read_candump(cap_path)
     db = peer_db()
     node_of = lambda fid: fid >> 5   # noqa: E731
     # every frame an axis sent: DLC 8, decodes strictly with ODrive's DBC
@@ -205,16 +179,16 @@ def test_holocart_controller_drives_the_emulated_odrives_on_vcan0(vcan_channel, 
             procs["candump"] = subprocess.Popen([can_utils("candump"), "-L", vcan_channel], stdout=out, stderr=err)
         for name in ("drivers", "controller"):
             with open(logs[name], "wb") as log:
-                procs[name] = subprocess.Popen(_holocart() + [name, str(CONFIG), "--bus", bus] + args,
+                procs[name] = subprocess.Popen(holocart_cmd() + [name, str(CONFIG), "--bus", bus] + args,
                                                stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
         # both up: the axes' heartbeats and the controller's state on the wire
         end = time.monotonic() + DEADLINE_S
-        while not ({n << 5 | 0x01 for n in nodes} | {state.frame_id}) <= {f for _t, f, _d in _capture(cap_path)}:
+        while not ({n << 5 | 0x01 for n in nodes} | {state.frame_id}) <= {f for _t, f, _d in read_candump(cap_path)}:
             for name in ("drivers", "controller"):
                 assert procs[name].poll() is None, logs[name].read_text()[-3000:]
             assert time.monotonic() < end, "the nodes did not come up"
             time.sleep(0.1)
-        r = subprocess.run(_holocart() + ["twist", *map(str, twist), "--for", "3", "--bus", bus, "--config", str(CONFIG)],
+        r = subprocess.run(holocart_cmd() + ["twist", *map(str, twist), "--for", "3", "--bus", bus, "--config", str(CONFIG)],
                            capture_output=True, text=True, timeout=DEADLINE_S, cwd=ROOT)
         assert r.returncode == 0, r.stderr
         for name in ("controller", "drivers"):
@@ -223,11 +197,8 @@ def test_holocart_controller_drives_the_emulated_odrives_on_vcan0(vcan_channel, 
         procs["candump"].send_signal(signal.SIGINT)
         procs["candump"].wait(timeout=10)
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-    frames = _capture(cap_path)
+        kill_all(procs)
+    frames = read_candump(cap_path)
     db = peer_db()
     twists = [t for t, fid, d in frames if fid == host_protocol(cfg.host_id_base)["TwistCommand"].frame_id]
     t0, t1 = min(twists), max(twists)
