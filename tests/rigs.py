@@ -45,6 +45,7 @@ import pytest
 from fakes import FirstOrderMotor, RecordingBus
 from vcan_tools import CANDUMP_LINE, can_utils
 
+from holocart.bus import djiesc
 from holocart.bus.codec import protocol
 from holocart.firmware.config import load_robot
 from holocart.firmware.controller.node import MotionController
@@ -52,6 +53,7 @@ from holocart.firmware.driver.node import MotorDriver
 from holocart.firmware.model.kinematics import integrate_pose
 from holocart.firmware.runtime.clock import SimClock
 from holocart.firmware.runtime.scheduler import Scheduler
+from holocart.sim.bench.host import TwistSender
 
 __all__ = ["PROTO", "ROOT", "CONFIGS", "CONFIG", "CFG", "D", "DT", "BROADCAST", "FEEDBACK", "ST", "ST_STATE",
            "FAULT_BIT", "FB_STATE", "DRV_ERR", "SETPOINT_FRAMES",
@@ -843,3 +845,53 @@ class Cia402DriveRig:
 
     def statusword(self) -> int:
         return struct.unpack_from("<H", self.sent(CIA402_TPDO1)[-1].data)[0]
+
+
+# --- the DJI controller client against synthesized ESCs ------------------------------------------
+
+DJI_CONFIG = ROOT / "configs" / "mecanum4_dji.yaml"
+DJI_MS = 1e-3
+
+
+class DjiControllerRig:
+    """A MotionController on a RecordingBus (mecanum4_dji), a host that talks to it, and four
+    synthesized ESCs whose rotors turn at given speeds (rev/s, motor direction), stepped at 1 kHz."""
+
+    def __init__(self, *sets: str):
+        self.cfg = load_robot(DJI_CONFIG, list(sets))
+        self.bus = RecordingBus()
+        self.ctl = MotionController(self.cfg, self.bus)
+        rig = self
+
+        class ToController(can.BusABC):
+            def __init__(self):
+                super().__init__(channel="host")
+
+            def send(self, msg, timeout=None):
+                rig.bus.inject(msg)
+
+            def _recv_internal(self, timeout):
+                return None, False
+
+        self.host = TwistSender(ToController(), self.cfg)
+        self.rev_s = [0.0] * 4
+        self.turns = [0.1 * i for i in range(4)]
+        self.silent: set[int] = set()
+        self.t = 0.0
+
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            for i, w in enumerate(self.cfg.wheels):
+                self.turns[i] += self.rev_s[i] * DJI_MS
+                if i not in self.silent:
+                    c = djiesc.feedback_codec("c620", w.node_id)
+                    angle = math.floor(self.turns[i] * 8192) % 8192
+                    self.bus.inject(c.message_seq([angle, self.rev_s[i] * 60, 0.0, 30]))
+            self.ctl.poll(self.t)
+            self.ctl.tick(self.t)
+            self.t = round(self.t + DJI_MS, 9)
+
+    def currents(self, fid: int = 0x200) -> list[tuple[float, ...]]:
+        c = self.ctl.proto.by_id(fid)
+        assert c is not None
+        return [c.decode_seq(m.data) for m in self.bus.sent_with_id(fid)]

@@ -12,14 +12,13 @@ import can
 import pytest
 
 from fakes import FirstOrderMotor, RecordingBus
+from rigs import DjiControllerRig as Rig
 from holocart.bus import djiesc
 from holocart.firmware.config import dji_top_rotor_rev_s, load_robot
-from holocart.firmware.controller.node import MotionController
 from holocart.firmware.driver.node import MotorDriver
 from holocart.firmware.profiles.dji.client import MultiTurn
 from holocart.firmware.profiles.dji.esc import DjiEscWire
 from holocart.firmware.profiles.dji.units import RotorUnits
-from holocart.sim.bench.host import TwistSender
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "mecanum4_dji.yaml"
@@ -213,50 +212,6 @@ def test_another_node_sending_the_escs_feedback_id_is_counted_not_a_fault():
 
 
 # --- the controller's client ---------------------------------------------------------------------
-
-class Rig:
-    """A MotionController on a RecordingBus, a host that talks to it, and four synthesized ESCs
-    whose rotors turn at given speeds (rev/s, motor direction)."""
-
-    def __init__(self, *sets: str):
-        self.cfg = cfg_with(*sets)
-        self.bus = RecordingBus()
-        self.ctl = MotionController(self.cfg, self.bus)
-        rig = self
-
-        class ToController(can.BusABC):
-            def __init__(self):
-                super().__init__(channel="host")
-
-            def send(self, msg, timeout=None):
-                rig.bus.inject(msg)
-
-            def _recv_internal(self, timeout):
-                return None, False
-
-        self.host = TwistSender(ToController(), self.cfg)
-        self.rev_s = [0.0] * 4
-        self.turns = [0.1 * i for i in range(4)]
-        self.silent: set[int] = set()
-        self.t = 0.0
-
-    def step(self, n: int = 1) -> None:
-        for _ in range(n):
-            for i, w in enumerate(self.cfg.wheels):
-                self.turns[i] += self.rev_s[i] * MS
-                if i not in self.silent:
-                    c = djiesc.feedback_codec("c620", w.node_id)
-                    angle = math.floor(self.turns[i] * 8192) % 8192
-                    self.bus.inject(c.message_seq([angle, self.rev_s[i] * 60, 0.0, 30]))
-            self.ctl.poll(self.t)
-            self.ctl.tick(self.t)
-            self.t = round(self.t + MS, 9)
-
-    def currents(self, fid: int = 0x200) -> list[tuple[float, ...]]:
-        c = self.ctl.proto.by_id(fid)
-        assert c is not None
-        return [c.decode_seq(m.data) for m in self.bus.sent_with_id(fid)]
-
 
 def test_the_controller_sends_one_0x200_per_tick_with_zero_currents_until_enabled():
     r = Rig()
