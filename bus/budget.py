@@ -18,7 +18,6 @@ from dataclasses import dataclass
 from typing import Any
 
 from holocart.bus.bits import stuffed_bounds
-from holocart.bus.codec import protocol
 
 #: worst-case load above which a budget warns (the design limit of the reference robot)
 WARN_PCT = 70.0

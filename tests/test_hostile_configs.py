@@ -20,7 +20,7 @@ import pytest
 import yaml
 
 import holocart.firmware.config as config
-from holocart.firmware.config import ConfigError, format_loc, load_robot, read_yaml
+from holocart.firmware.config import ConfigError, format_loc, load_robot
 from holocart.sim.cli.main import main
 
 ROOT = Path(__file__).resolve().parent.parent

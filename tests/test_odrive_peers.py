@@ -29,7 +29,6 @@ from odrive_rig import peer_db, odrive_cfg
 
 from holocart.bus.hostframes import host_protocol
 from holocart.firmware.controller.lifecycle import ControllerState
-from holocart.firmware.driver.lifecycle import DriverState
 from holocart.firmware.runtime.clock import RealClock
 from holocart.sim.bench.host import TwistSender
 from holocart.sim.bench.nodes import ControllerSide, DriversSide
