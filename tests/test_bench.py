@@ -168,12 +168,14 @@ def test_lockstep_runs_a_rate_group_as_one_task_and_the_plant_in_its_own_steps(c
     fine = with_plant(cfg, step_s=0.0005)       # two plant steps per driver tick
     b = Bench(fine, SHORT)
     b.run()
-    assert [t.name for t in b.sched.tasks] == ["plant", "drivers", "controller", "host", "observers"]
-    assert b.sched.task("plant").period_s == pytest.approx(1e-3)    # read every 1 ms: one task
+    assert [t.name for t in b.sched.tasks] == ["lockstep"]           # plant, drivers, ..., one task
+    assert b.sched.task("lockstep").period_s == pytest.approx(1e-3)  # the plant read every 1 ms
+    assert b.sched.task("lockstep").ticks == 401
     assert b.plant.time == pytest.approx(0.4, abs=1e-12) and b.plant._steps == 800
     odd = with_plant(cfg, step_s=0.0003)        # not a whole number of steps per read: its own task
     b = Bench(odd, SHORT)
     b.run()
+    assert [t.name for t in b.sched.tasks] == ["plant", "drivers", "controller", "host", "observers"]
     assert b.sched.task("plant").period_s == pytest.approx(0.0003)
 
 

@@ -98,6 +98,43 @@ def test_grids_of_different_rates_meet_exactly_without_drift():
     assert clock.now() == 10.0
 
 
+def test_a_cyclic_task_runs_its_rows_when_and_in_the_order_tasks_of_their_own_would():
+    rates = [("fast", 0.001), ("half", 0.002), ("fast2", 0.001), ("fifth", 0.005), ("tenth", 0.01)]
+
+    def record(log):
+        return [(name, p, (lambda now, name=name: log.append((round(now * 1e6), name)))) for name, p in rates]
+    alone, grouped = [], []
+    s = Scheduler(SimClock())
+    for name, p, fn in record(alone):
+        s.add(name, p, fn)
+    s.run_until(0.05)
+    g = Scheduler(SimClock())
+    task = g.add_cyclic("group", record(grouped))
+    g.run_until(0.05)
+    assert grouped == alone and len(alone) == 51 + 26 + 51 + 11 + 6
+    assert [t.name for t in g.tasks] == ["group"] and task.period_ns == 1_000_000 and task.ticks == 51
+    with pytest.raises(ValueError, match="0.0015|1500000 ns"):
+        Scheduler(SimClock()).add_cyclic("odd", [("a", 0.001, print), ("b", 0.0015, print)])
+    with pytest.raises(ValueError):
+        Scheduler(SimClock()).add_cyclic("empty", [])
+
+
+def test_a_cyclic_task_keeps_its_rows_on_the_grid_across_skipped_slots():
+    clock = SimClock()
+    seen = []
+
+    def slow(now):                  # the 1 ms row overruns at 3 ms by 1.5 ms: slot 4 is skipped
+        seen.append(("fast", round(now * 1e3, 3)))
+        if abs(now - 0.003) < 1e-9:
+            clock.advance(0.0015)
+    s = Scheduler(clock)
+    s.add_cyclic("g", [("fast", 0.001, slow), ("even", 0.002, lambda now: seen.append(("even", round(now * 1e3, 3))))])
+    s.run_until(0.008)
+    evens = [t for name, t in seen if name == "even"]
+    assert evens == [0.0, 2.0, 6.0, 8.0]          # on the 2 ms grid, never at an odd slot (5 ms)
+    assert s.task("g").skipped == 1
+
+
 def test_phase_offsets_the_grid():
     clock = SimClock()
     s = Scheduler(clock)

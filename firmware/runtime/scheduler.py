@@ -204,6 +204,40 @@ class Scheduler:
         return self.add(name or node.name, period_s, run, phase_s,
                         on_overrun=getattr(node, "note_overrun", None))
 
+    def add_cyclic(self, name: str, rows: list[tuple[str, float, Callable[[float], object]]],
+                   on_overrun: Callable[[int], None] | None = None) -> Task:
+        """Rows (name, period_s, fn) whose periods are whole multiples of the shortest, as one task
+        of that period: a cyclic executive. At each slot the rows due run in the order given, at
+        the grid points (phase 0) tasks of their own would have, in the order tasks registered in
+        that order would run; one dispatch per slot instead of one per row. Raises ValueError
+        when a period is not a whole multiple of the shortest (then register them as tasks)."""
+        if not rows:
+            raise ValueError(f"cyclic task {name!r}: no rows")
+        periods = [to_ns(p) for _, p, _ in rows]
+        base = min(periods)
+        if base < 1:
+            raise ValueError(f"cyclic task {name!r}: a period below 1 ns")
+        for (row, _, _), p in zip(rows, periods):
+            if p % base:
+                raise ValueError(f"cyclic task {name!r}: {row}'s period {p} ns is not a whole multiple "
+                                 f"of the shortest, {base} ns")
+        every = tuple(p // base for p in periods)
+        fns = tuple(fn for _, _, fn in rows)
+        if all(k == 1 for k in every):
+            def run(now: float) -> None:
+                for fn in fns:
+                    fn(now)
+        else:
+            plan = tuple(zip(every, fns))
+
+            def run(now: float) -> None:
+                k = task.k                  # this slot's index on the grid (skipped slots count)
+                for div, fn in plan:
+                    if div == 1 or k % div == 0:
+                        fn(now)
+        task = self.add(name, base / _NS, run, on_overrun=on_overrun)
+        return task
+
     def task(self, name: str) -> Task:
         return self._by_name[name]
 

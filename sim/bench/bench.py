@@ -425,12 +425,15 @@ class Bench:
         # plant and drivers follow it in the same wake-up (every distinct instant costs a sleep
         # and a spin), the plant stepping up to the drivers' instant in its fixed steps.
         #
-        # Lockstep runs each rate group as one dispatch (every dispatch costs the scheduler a heap
-        # pop and push): the plant at the fastest rate that reads it, stepping up to it in its
-        # fixed steps (the same steps at the same instants as a task of its own step), the
-        # drivers as one task, the events and the telemetry as one. Same order, same frames.
+        # Lockstep runs the whole robot as one dispatch per slot where the rates allow (every
+        # dispatch costs the scheduler a heap pop and push): the plant at the fastest rate that
+        # reads it, stepping up to it in its fixed steps (the same steps at the same instants as
+        # a task of its own step), the drivers as one row, the controller, the host, then the
+        # events and the telemetry as one row, all as a cyclic task of the shortest period (each
+        # row at its own rate, in this order). Same order, same frames, as tasks of their own.
         c_period = 1.0 / cfg.controller.loop_rate_hz
         d_period = 1.0 / cfg.drivers.loop_rate_hz
+        rows: list[tuple[str, float, Any]] = []   # lockstep: the rows of the cyclic task
         self._driver_tasks = list(self.drivers)
         if self.realtime:
             # the drivers read the plant at the instant it was stepped to, all in one task: as
@@ -439,10 +442,19 @@ class Bench:
             sched.add_node(self.controller, c_period)
             sched.add("drivers", d_period, self._world_tick())
         else:
-            sched.add("plant", _plant_period(cfg.plant.step_s, min(c_period, d_period)), self.plant.advance)
-            sched.add("drivers", d_period, self._drivers_tick())
-            sched.add_node(self.controller, c_period)
-        sched.add("host", 1.0 / cfg.bus.protocol.command_rate_hz / 4, self.host.tick)
+            ctl = self.controller
+            poll, tick = ctl.poll, ctl.tick
+
+            def controller(now: float) -> None:
+                poll(now)
+                tick(now)
+            rows = [("plant", _plant_period(cfg.plant.step_s, min(c_period, d_period)), self.plant.advance),
+                    ("drivers", d_period, self._drivers_tick()), ("controller", c_period, controller)]
+        host_period = 1.0 / cfg.bus.protocol.command_rate_hz / 4
+        if self.realtime:
+            sched.add("host", host_period, self.host.tick)
+        else:
+            rows.append(("host", host_period, self.host.tick))
         pending = sorted(enumerate(self.scenario.events), key=lambda e: (e[1].at_s, e[0]))
         ends: list[tuple[float, int]] = []
         self.event_times = [e.at_s for e in self.scenario.events]
@@ -482,7 +494,13 @@ class Bench:
             def observers(now: float) -> None:
                 events(now)
                 telemetry(now)
-            sched.add("observers", c_period, observers)
+            rows.append(("observers", c_period, observers))
+            try:
+                sched.add_cyclic("lockstep", rows, on_overrun=getattr(ctl, "note_overrun", None))
+            except ValueError:   # rates that share no grid: a task each, in the same order
+                for name, period, fn in rows:
+                    on = getattr(ctl, "note_overrun", None) if name == "controller" else None
+                    sched.add(name, period, fn, on_overrun=on)
         if progress is not None:
             sched.add("progress", 0.1, lambda now: progress(now, self.duration_s))
         return sched
