@@ -213,3 +213,44 @@ def test_poll_is_on_the_command_line_and_spin_us_overrides_it():
     assert rt_args.spin_s(a) == pytest.approx(150e-6) and not rt_args.options(a).poll
     a = p.parse_args(["--no-poll"])
     assert rt_args.spin_s(a) is None and not rt_args.options(a).poll
+
+
+@pytest.mark.parametrize("command, robot", [("run", True), ("perf", True), ("controller", False), ("drivers", False)])
+def test_the_whole_robot_in_one_process_defaults_to_the_measured_best_policy(command, robot):
+    import math
+
+    from holocart.sim.cli import rt_args
+    from holocart.sim.cli.main import build_parser
+
+    argv = [command] if command == "perf" else [command, MECANUM]
+    a = build_parser().parse_args(argv)
+    opts, spin = rt_args.options(a), rt_args.spin_s(a)
+    last = max(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") and len(os.sched_getaffinity(0)) > 1 else None
+    if robot:   # run --realtime and perf: SCHED_FIFO 50, the last CPU, memory locked, a 100 us spin
+        assert (opts.priority, opts.lock_memory, opts.poll) == (50, True, False)
+        assert opts.cpus == ((last,) if last is not None else ())
+        assert spin == pytest.approx(100e-6)
+    else:       # a node process keeps the normal scheduler and the clock's default spin
+        assert (opts.priority, opts.lock_memory, opts.cpus) == (0, False, ())
+        assert spin is None
+    given = build_parser().parse_args([*argv, "--rt-priority", "0", "--cpu", "0", "--no-lock-memory", "--poll"])
+    opts = rt_args.options(given)
+    assert (opts.priority, opts.cpus, opts.lock_memory, rt_args.spin_s(given)) == (0, (0,), False, math.inf)
+
+
+def test_real_time_runs_the_robot_on_the_lockstep_bus_unless_told_otherwise():
+    from holocart.bus.lockstep import LockstepBus
+    from holocart.firmware.config import load_robot
+    from holocart.firmware.runtime.clock import SimClock
+    from holocart.sim.bench.bench import Bench
+    from holocart.sim.bench.scenario import Scenario
+
+    cfg = load_robot(MECANUM)
+    sc = Scenario.model_validate({"name": "rt", "phases": [{"name": "idle", "for_s": 0.05}]})
+    b = Bench(cfg, sc, realtime=True, clock=SimClock())
+    assert all(isinstance(bus, LockstepBus) for bus in b._buses)
+    r = b.run()
+    assert r.channel == cfg.bus.channel and len(r.wire) > 0      # the wire modelled, on its clock
+    v = Bench(cfg, sc, realtime=True, clock=SimClock(), bus_spec="virtual:rt-given")
+    assert not any(isinstance(bus, LockstepBus) for bus in v._buses)
+    v.shutdown()

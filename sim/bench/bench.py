@@ -180,7 +180,10 @@ class Bench:
                  bus_spec: str | None = None, seed: int = 0, duration_s: float | None = None,
                  spin_s: float | None = None, sim_interface: str = "lockstep",
                  rt: RealtimeOptions | None = None, clock=None, telemetry_hz: float | None = None):
-        """sim_interface: the python-can interface of a lockstep (simulated-time) run: the
+        """bus_spec: the bus of a real-time run (default: the lockstep bus on the wall clock, the
+        wire modelled as in lockstep; a lockstep run always uses its own simulated bus).
+
+        sim_interface: the python-can interface of a lockstep (simulated-time) run: the
         lockstep bus (default; wire time and arbitration modelled), or "virtual" to measure
         python-can's own in-process bus (frames arrive at once, no wire model).
 
@@ -217,7 +220,7 @@ class Bench:
         # the config's channel name (so logs read like the real bus), unless another bench holds it
 
         self.channel = cfg.bus.channel
-        if not realtime and get_channel(self.channel) is not None:
+        if (not realtime or bus_spec is None) and get_channel(self.channel) is not None:
             self.channel = f"{cfg.bus.channel}-{next(_bench_ids)}"
         self.bus_spec = bus_spec
         self.sim_interface = sim_interface
@@ -247,11 +250,11 @@ class Bench:
 
     # --- buses --------------------------------------------------------------------------------
     def _open(self, name: str) -> can.BusABC:
-        if self.realtime:  # (the lockstep interface, if asked for, runs on the wall clock here)
+        if self.realtime and self.bus_spec is not None:  # (a lockstep spec runs on the wall clock)
             bus = open_bus(self.cfg.bus, spec=self.bus_spec, clock=self.clock.now)
         elif self.sim_interface != "lockstep":
             bus = can.Bus(interface=self.sim_interface, channel=self.channel)
-        else:
+        else:   # the lockstep bus, on the simulated clock, or on the wall clock in real time
             bus = can.Bus(interface="lockstep", channel=self.channel, clock=self.clock.now,
                           bitrate=self.cfg.bus.bitrate)
         self._buses.append(bus)

@@ -11,18 +11,19 @@
 - codec: our DBC-compiled encode+decode per frame against cantools';
 - bus: send+recv per frame, lockstep vs virtual;
 - plant: one 4-wheel plant step (median, p99);
-- real time: the whole robot paced to the wall clock at 1 kHz for --rt-seconds: missed deadlines,
+- real time: the whole robot paced to the wall clock at 1 kHz for --rt-seconds, on the lockstep
+  bus as `holocart run --realtime` runs it: missed deadlines,
   lateness p50/p99/p99.9 of the controller's loop, CPU share of the process; then the controller
   alone, as `holocart controller` runs it; then the machine's floor: the same clock and scheduler
   with an empty task (what cyclictest measures), so a figure can be read against what this
   machine allows at all. All three under the same host policy (firmware.realtime, the same
-  options as the node commands): by default polling (never sleeping) on the last CPU with memory
-  locked under the normal scheduler, the setting that keeps deadlines on a virtual machine
-  (measured in the README against sleep-and-spin and SCHED_FIFO).
+  options as the node commands): by default `run --realtime`'s, SCHED_FIFO 50 where granted on
+  the last CPU with memory locked, sleeping to 100 us before each deadline and spinning the rest
+  (measured in the README against polling and the normal scheduler).
   A shared or virtual machine stalls in bursts, so the three run in --rt-rounds interleaved
   rounds; each figure is the median round, and every round's misses are listed.
 Goals: lockstep within 1.3x of the floor (and >= 20x real time); real time <= 0.1 % missed
-deadlines, p99 <= 50 us.
+deadlines, p99 <= 50 us, <= 35 % of a core.
 """
 
 from __future__ import annotations
@@ -52,7 +53,8 @@ def add_arguments(p) -> None:
     p.add_argument("--scale-seconds", type=float, default=1.0,
                    help="simulated seconds per cell of the scaling table (0 skips it)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
-    rt_args.add_arguments(p, lock_default=True, poll_default=True, stall_option=False,
+    rt_args.add_arguments(p, priority_default=rt_args.ROBOT_PRIORITY, lock_default=True, stall_option=False,
+                          spin_default_us=rt_args.ROBOT_SPIN_US, last_cpu_default=True,
                           cpu_help=" (default: the last CPU this process may use)")
 
 
@@ -202,22 +204,12 @@ def machine_floor(cfg, seconds: float, rt, spin_s) -> dict:
     return _alone(seconds, rt, spin_s, add)
 
 
-def _rt_options(args):
-    """The host policy of the real-time measurements: the options given, else the last CPU."""
-    opts = rt_args.options(args)
-    if not opts.cpus and hasattr(os, "sched_getaffinity"):
-        allowed = sorted(os.sched_getaffinity(0))
-        if len(allowed) > 1:
-            opts = dataclasses.replace(opts, cpus=(allowed[-1],))
-    return opts
-
-
 def measure(args) -> dict:
     from holocart.sim.perf.bus_bench import bus_bench, codec_bench
     from holocart.sim.perf.plant_bench import bench_plant_step
 
     cfg = load_robot(args.config)
-    rt, spin = _rt_options(args), rt_args.spin_s(args)  # bad options fail before measuring
+    rt, spin = rt_args.options(args), rt_args.spin_s(args)  # bad options fail before measuring
     if args.rt_rounds < 1:
         raise UsageError(f"--rt-rounds: must be >= 1, got {args.rt_rounds}")
     if args.repeat < 1:
@@ -252,6 +244,7 @@ def measure(args) -> dict:
     if "realtime" in res:
         g["realtime_missed_0.1pct"] = res["realtime"]["missed_pct"] <= 0.1
         g["realtime_p99_50us"] = (res["realtime"]["late_us_p99"] or 0.0) <= 50.0
+        g["realtime_cpu_35pct"] = res["realtime"]["cpu_share_pct"] <= 35.0
     return res
 
 
@@ -294,7 +287,8 @@ def format_results(r: dict) -> str:
                   f"{rt['missed_deadlines']:>6} ({rt['missed_pct']:.3f} %)  {'<= 0.1 %':>10}  {ok('realtime_missed_0.1pct')}",
                   f"{'  controller lateness p50 / p99 / p99.9':<46} {rt['late_us_p50']:>5.1f} / {rt['late_us_p99']:.1f} / "
                   f"{rt['late_us_p999']:.1f} µs  {'p99 <= 50':>10}  {ok('realtime_p99_50us')}",
-                  f"{'  CPU share of one core':<46} {rt['cpu_share_pct']:>12.1f} %"]
+                  f"{'  CPU share of one core':<46} {rt['cpu_share_pct']:>12.1f} %  {'<= 35 %':>10}  "
+                  f"{ok('realtime_cpu_35pct')}"]
         for key, title in (("realtime_controller_alone", "controller alone (as holocart controller)"),
                            ("realtime_machine_floor", "machine floor (empty task, same clock)")):
             a = r[key]

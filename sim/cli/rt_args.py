@@ -4,16 +4,30 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 
 from holocart.firmware.errors import UsageError
 from holocart.firmware.runtime.realtime import RealtimeOptions, parse_cpus
 
+#: The whole robot in one process (`run --realtime`, `perf`): the host policy measured best on a
+#: shared 2-CPU VM (README, Performance): SCHED_FIFO 50 where granted, the last CPU, memory
+#: locked, sleeping until 100 us before each deadline (under SCHED_FIFO a sleep wakes closer to
+#: its time than under the normal scheduler, so half the nodes' default spin keeps p99 at a few us).
+ROBOT_PRIORITY = 50
+ROBOT_SPIN_US = 100.0
+
 
 def add_arguments(p, *, priority_default: int = 0, lock_default: bool = False, poll_default: bool = False,
-                  cpu_help: str = "", stall_option: bool = True) -> None:
+                  cpu_help: str = "", stall_option: bool = True, spin_default_us: float | None = None,
+                  last_cpu_default: bool = False) -> None:
+    """The real-time host options; the defaults given are the command's policy (spin_default_us
+    None: the clock's DEFAULT_SPIN_S; last_cpu_default: pin to the last CPU this process may use
+    unless --cpu says otherwise)."""
+    p.set_defaults(rt_spin_default_us=spin_default_us, rt_last_cpu=last_cpu_default)
     g = p.add_argument_group("real-time host options (Linux)")
-    g.add_argument("--spin-us", type=float, help="busy-wait this long before each deadline "
-                                                  "(default: the measured setting, 0 = plain sleep)")
+    spin = "the measured setting" if spin_default_us is None else f"{spin_default_us:g}"
+    g.add_argument("--spin-us", type=float, help=f"busy-wait this long before each deadline "
+                                                  f"(default: {spin}, 0 = plain sleep)")
     g.add_argument("--poll", action=argparse.BooleanOptionalAction, default=poll_default,
                    help="never sleep: busy-wait to every deadline (a whole core; best on a virtual "
                         "machine, whose sleeping vCPU wakes late; --spin-us overrides it; "
@@ -53,6 +67,10 @@ def options(args, *, collect: bool = True) -> RealtimeOptions:
         cpus = parse_cpus(args.cpu) if args.cpu else ()
     except ValueError as e:
         raise UsageError(f"--cpu: {e}") from None
+    if not cpus and getattr(args, "rt_last_cpu", False) and hasattr(os, "sched_getaffinity"):
+        allowed = sorted(os.sched_getaffinity(0))
+        if len(allowed) > 1:     # (one CPU: nothing to choose)
+            cpus = (allowed[-1],)
     return RealtimeOptions(priority=args.rt_priority, cpus=cpus, lock_memory=args.lock_memory,
                            collect=collect, poll=spin_s(args) == math.inf)
 
@@ -70,7 +88,8 @@ def max_gap_s(args, default: float | None) -> float | None:
 def spin_s(args) -> float | None:
     """--spin-us in seconds, inf with --poll (None: the clock's default)."""
     if args.spin_us is None:
-        return math.inf if args.poll else None
+        default = getattr(args, "rt_spin_default_us", None)
+        return math.inf if args.poll else None if default is None else default * 1e-6
     if not (args.spin_us >= 0 and math.isfinite(args.spin_us)):
         raise UsageError(f"--spin-us: must be >= 0, got {args.spin_us}")
     return args.spin_us * 1e-6

@@ -1,7 +1,9 @@
 """holocart run CONFIG: the whole robot (controller, drivers, plant) on one bus, running a scenario.
 
 Lockstep by default (simulated clock, lockstep bus, deterministic, faster than real time);
---realtime paces to the wall clock on the config's bus (virtual unless --bus says otherwise).
+--realtime paces the same run to the wall clock: on the lockstep bus (its wire model on the wall
+clock) unless --bus names another, under the robot's host policy (rt_args: SCHED_FIFO 50 where
+granted, the last CPU, memory locked, a 100 us spin).
 Without --scenario it runs the built-in demo. Writes the bus log (candump format; .asc/.blf/.trc/
 .csv by --log-name extension), telemetry.csv, summary.json and report.png into --out (default
 runs/<timestamp>/); every output is checked before the run starts. The bus log carries the
@@ -40,8 +42,8 @@ def add_arguments(p) -> None:
     p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
                    help="override a config field, e.g. --set controller.loop_rate_hz=500 (repeatable)")
     p.add_argument("--realtime", action="store_true", help="pace to the wall clock on a real-time bus")
-    p.add_argument("--bus", help="with --realtime: bus spec overriding the config, e.g. socketcan:vcan0 or "
-                                 "virtual:demo (a lockstep run always uses its own simulated bus)")
+    p.add_argument("--bus", help="with --realtime: the bus (default: the lockstep bus on the wall clock), e.g. "
+                                 "socketcan:vcan0 or virtual:demo (a lockstep run always uses its own simulated bus)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: the scenario's length)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random choice (faults, noise)")
     p.add_argument("--out", help="output folder (default runs/<timestamp>/)")
@@ -55,7 +57,9 @@ def add_arguments(p) -> None:
     p.add_argument("--telemetry-hz", type=float, metavar="HZ",
                    help="sample the telemetry at HZ, the controller's rate divided by a whole number "
                         "(default: every controller tick); the bus log does not change")
-    rt_args.add_arguments(p)
+    rt_args.add_arguments(p, priority_default=rt_args.ROBOT_PRIORITY, lock_default=True,
+                          spin_default_us=rt_args.ROBOT_SPIN_US, last_cpu_default=True,
+                          cpu_help=" (default with --realtime: the last CPU this process may use)")
 
 
 #: bus log formats (python-can's writers) by --log-name extension
@@ -317,7 +321,7 @@ def run(args) -> int:
     if args.bus is not None and not args.realtime:
         raise UsageError(f"--bus {args.bus}: only with --realtime (a lockstep run uses its own simulated bus)")
     channel = cfg.bus.channel
-    if args.realtime:
+    if args.realtime and args.bus is not None:
         channel = resolve_bus(cfg.bus, args.bus).channel or channel
     log_name = check_log_name(args.log_name)
     epoch = parse_log_epoch(args.log_epoch, args.realtime)
@@ -333,7 +337,7 @@ def run(args) -> int:
                   duration_s=args.duration, spin_s=spin, rt=rt, clock=clock, telemetry_hz=args.telemetry_hz)
     mode = "real time" if args.realtime else "lockstep"
     print(f"holocart run: {cfg.name}, scenario {scenario.name}, {bench.duration_s:g} s, {mode}"
-          + (f" on {args.bus}" if args.bus else ""), flush=True)
+          + (f" on {args.bus or 'lockstep'}" if args.realtime else ""), flush=True)
     wall_start = time.time() if args.realtime else None
     roles = resolved_roles(scenario, cfg)
     if roles:
