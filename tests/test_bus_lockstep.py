@@ -282,7 +282,7 @@ def test_channels_are_shared_by_name_and_isolated_otherwise(clock):
 
 
 def test_statistics_are_exact(clock):
-    tx, rx = _bus(clock), _bus(clock)
+    tx, _rx = _bus(clock), _bus(clock)     # (a listener on the channel, as on a real bus)
     proto = protocol()
     sent = []
     for i in range(50):

@@ -65,7 +65,7 @@ def run_feedforward(cfg, start, plan, duration=DURATION_S):
 
 
 def _cases(name, count, seed):
-    cfg = load_robot(CONFIG_DIR / f"{name}.yaml")
+    load_robot(CONFIG_DIR / f"{name}.yaml")      # (the robot file must load)
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(count):
