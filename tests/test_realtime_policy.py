@@ -250,7 +250,8 @@ def test_real_time_runs_the_robot_on_the_lockstep_bus_unless_told_otherwise():
     b = Bench(cfg, sc, realtime=True, clock=SimClock())
     assert all(isinstance(bus, LockstepBus) for bus in b._buses)
     r = b.run()
-    assert r.channel == cfg.bus.channel and len(r.wire) > 0      # the wire modelled, on its clock
+    assert r.channel == b.channel and len(r.wire) > 0   # the wire modelled, on its clock (the config's
+    assert b.channel.startswith(cfg.bus.channel)          # channel, or a free one like it)
     v = Bench(cfg, sc, realtime=True, clock=SimClock(), bus_spec="virtual:rt-given")
     assert not any(isinstance(bus, LockstepBus) for bus in v._buses)
     v.shutdown()
