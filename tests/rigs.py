@@ -41,6 +41,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import can
+import canopen
 import pytest
 from fakes import FirstOrderMotor, RecordingBus
 from vcan_tools import CANDUMP_LINE, can_utils
@@ -895,3 +896,316 @@ class DjiControllerRig:
         c = self.ctl.proto.by_id(fid)
         assert c is not None
         return [c.decode_seq(m.data) for m in self.bus.sent_with_id(fid)]
+
+
+# --- a plain python `canopen` CiA 402 device, and holocart's master in front of it -------------
+
+class PlainCia402Device:
+    """A CiA 402 velocity drive as its application would be written on python `canopen` (2.4.1)
+    alone: a `canopen.LocalNode` from the EDS, nothing of holocart's drive code. The library gives
+    the object dictionary, the SDO server, NMT states and the EMCY producer; what it leaves to the
+    application (design notes 2.5) is done here, from `poll(now)`, the device's own loop (no
+    threads, no wall clock):
+
+    - a boot-up at power-on and once per reset (communication: the 0x1000..0x1FFF objects back to
+      the EDS; node: all of them and the power state machine), then PRE-OPERATIONAL; heartbeats
+      at 0x1017 (restarted when it is written);
+    - on NMT start the PDOs as the master configured them, read back through the library's own
+      PDO maps (`rpdo.read()` / `tpdo.read()` upload from the node's data_store, EDS values
+      underneath): a received RPDO is written into the object dictionary (synchronous ones,
+      transmission type 0..240, at the next SYNC), TPDOs of types 1..240 go out every n-th SYNC;
+    - the power state machine of CiA 402 (IEC 61800-7-201, its table of commands and transitions,
+      `TABLE`) on every controlword write, the fault reset on the rising edge of bit 7; the quick
+      stop finishes at the SYNC after a TPDO showed it, as 0x605A says (1..4: SWITCH ON DISABLED; 5..8: stay);
+    - 0x606C echoes the target velocity 0x60FF while OPERATION ENABLED (else 0), 0x6061 echoes
+      0x6060; `fault(code)` is a device fault: FAULT REACTION ACTIVE with an EMCY, FAULT one SYNC
+      after a TPDO showed it; the fault reset sends the error reset EMCY.
+
+    `controlwords` / `states` log what the device was told and where it went, with `poll`'s time."""
+
+    #: statusword per state (CiA 402: the bits of mask 0x6F / 0x4F), remote (bit 9) set
+    STATUSWORD = {"NOT READY TO SWITCH ON": 0x0000, "SWITCH ON DISABLED": 0x0040, "READY TO SWITCH ON": 0x0031,
+                  "SWITCHED ON": 0x0033, "OPERATION ENABLED": 0x0037, "QUICK STOP ACTIVE": 0x0017,
+                  "FAULT REACTION ACTIVE": 0x001F, "FAULT": 0x0008}
+    REMOTE = 0x0200
+    #: device control commands: (mask, value) of controlword bits 7, 3, 2, 1, 0 (CiA 402's table)
+    COMMANDS = (("shutdown", 0x87, 0x06), ("switch on", 0x8F, 0x07), ("enable operation", 0x8F, 0x0F),
+                ("disable voltage", 0x82, 0x00), ("quick stop", 0x86, 0x02))
+    #: (state, command) -> state: CiA 402 transitions 2..12 and 16 ("switch on" in OPERATION
+    #: ENABLED is "disable operation", 5; "enable operation" in READY TO SWITCH ON is 3 + 4)
+    TABLE = {
+        ("SWITCH ON DISABLED", "shutdown"): "READY TO SWITCH ON",                       # 2
+        ("READY TO SWITCH ON", "switch on"): "SWITCHED ON",                             # 3
+        ("READY TO SWITCH ON", "enable operation"): "OPERATION ENABLED",                # 3 + 4
+        ("READY TO SWITCH ON", "disable voltage"): "SWITCH ON DISABLED",                # 7
+        ("READY TO SWITCH ON", "quick stop"): "SWITCH ON DISABLED",                     # 7
+        ("SWITCHED ON", "enable operation"): "OPERATION ENABLED",                       # 4
+        ("SWITCHED ON", "shutdown"): "READY TO SWITCH ON",                              # 6
+        ("SWITCHED ON", "disable voltage"): "SWITCH ON DISABLED",                       # 10
+        ("SWITCHED ON", "quick stop"): "SWITCH ON DISABLED",                            # 10
+        ("OPERATION ENABLED", "switch on"): "SWITCHED ON",                              # 5
+        ("OPERATION ENABLED", "shutdown"): "READY TO SWITCH ON",                        # 8
+        ("OPERATION ENABLED", "disable voltage"): "SWITCH ON DISABLED",                 # 9
+        ("OPERATION ENABLED", "quick stop"): "QUICK STOP ACTIVE",                       # 11
+        ("QUICK STOP ACTIVE", "disable voltage"): "SWITCH ON DISABLED",                 # 12
+    }
+
+    def __init__(self, channel: str, eds: str | Path, node_id: int = 1):
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.net = canopen.Network(self.bus)
+        self.node = canopen.LocalNode(node_id, str(eds))
+        self.node._write_callbacks.remove(self.node.nmt.on_write)   # (no heartbeat thread)
+        self.net.add_node(self.node)
+        self.node.add_write_callback(self._on_write)
+        self.net.subscribe(0x080, self._on_sync)
+        self.id = node_id
+        self.frames: list[can.Message] = []     # everything the device received
+        self.controlwords: list[tuple[float, int]] = []
+        self.states: list[tuple[float, str]] = []
+        self.now = 0.0
+        self._hb_next = math.inf
+        self._booted = False
+        self._shown = ""                                      # the state the last SYNC's TPDOs showed
+        self._sync_count: dict[int, int] = {}
+        self._pending: list[tuple[int, int, bytes]] = []      # synchronous RPDO data, for the next SYNC
+        self._power_on()
+
+    # --- the device's loop ---------------------------------------------------------------------
+    def poll(self, now: float) -> None:
+        self.now = now
+        if not self._booted:                                           # power-on: boot-up, PRE-OPERATIONAL
+            self._booted = True
+            self._boot_up()
+        while (m := self.bus.recv(0.0)) is not None:
+            self.frames.append(m)
+            self.net.notify(m.arbitration_id, m.data, m.timestamp)
+            if m.arbitration_id == 0 and len(m.data) == 2 and m.data[1] in (0, self.id):
+                self._on_nmt(m.data[0])
+        if now + 1e-12 >= self._hb_next:
+            self.net.send_message(0x700 + self.id, bytes((self.node.nmt._state,)))
+            period = self._u(0x1017, 0) / 1000.0
+            self._hb_next = self._hb_next + period if period > 0 else math.inf
+
+    def fault(self, code: int, register: int = 0x01) -> None:
+        """A fault of the device's own (transition 13), announced by EMCY."""
+        self._go("FAULT REACTION ACTIVE")
+        self.node.emcy.send(code, register)
+
+    @property
+    def state(self) -> str:
+        return self.states[-1][1]
+
+    def statusword(self) -> int:
+        return struct.unpack("<H", self.node.get_data(0x6041, 0))[0]
+
+    def value(self, index: int, sub: int = 0, fmt: str = "<i") -> int:
+        return struct.unpack(fmt, self.node.get_data(index, sub))[0]
+
+    # --- NMT -----------------------------------------------------------------------------------
+    def _on_nmt(self, cs: int) -> None:
+        store = self.node.data_store
+        if cs in (0x81, 0x82):
+            for index in [i for i in store if cs == 0x81 or 0x1000 <= i < 0x2000]:
+                del store[index]
+            if cs == 0x81:
+                self._power_on()
+            self._boot_up()
+        elif cs == 0x01:                                               # start: the maps as configured
+            self.node.rpdo.read()
+            self.node.tpdo.read()
+            for p in self.node.rpdo.map.values():
+                if self._on_rpdo not in p.callbacks:
+                    p.add_callback(self._on_rpdo)
+            self._sync_count = {k: 0 for k in self.node.tpdo.map}
+            self._pending.clear()
+
+    def _boot_up(self) -> None:
+        self.net.send_message(0x700 + self.id, b"\x00")
+        self.node.nmt._state = 0x7F                                    # (the library stays in 0)
+        period = self._u(0x1017, 0) / 1000.0
+        self._hb_next = self.now + period if period > 0 else math.inf
+
+    def _power_on(self) -> None:
+        self.cw = 0
+        self.target = 0
+        store, d = self.node.data_store, self.node.object_dictionary
+        for index, fmt in ((0x6064, "<i"), (0x6077, "<h")):            # no motor here: position, torque 0
+            if index in d:
+                store.setdefault(index, {})[0] = struct.pack(fmt, 0)
+        if 0x6061 in d:
+            store.setdefault(0x6061, {})[0] = self.node.get_data(0x6060, 0) if 0x6060 in d else b"\0"
+        self.states.append((self.now, "SWITCH ON DISABLED"))           # transitions 0, 1
+        self._publish()
+
+    # --- PDOs ----------------------------------------------------------------------------------
+    def _on_rpdo(self, pdo) -> None:
+        if self.node.nmt.state != "OPERATIONAL" or len(pdo.data) * 8 < pdo.length:
+            return
+        values = [(v.index, v.subindex, bytes(v.get_data())) for v in pdo.map if v.length]
+        if pdo.trans_type is not None and pdo.trans_type <= 240:
+            self._pending += values
+        else:
+            for index, sub, data in values:
+                self.node.set_data(index, sub, data)
+
+    def _on_sync(self, _id, _data, _ts) -> None:
+        if self.node.nmt.state != "OPERATIONAL":
+            return
+        # what finishes by itself, once a TPDO has shown the state: the fault reaction, the quick stop
+        if self._shown == self.state == "FAULT REACTION ACTIVE":
+            self._go("FAULT")                                          # 14
+        elif self._shown == self.state == "QUICK STOP ACTIVE" and self._option() in range(0, 5):
+            self._go("SWITCH ON DISABLED")                             # 12
+        pending, self._pending = self._pending, []
+        for index, sub, data in pending:
+            self.node.set_data(index, sub, data)
+        for k, p in self.node.tpdo.map.items():
+            if not p.enabled or p.trans_type is None or not 1 <= p.trans_type <= 240:
+                continue
+            self._sync_count[k] = self._sync_count.get(k, 0) + 1
+            if self._sync_count[k] % p.trans_type == 0:
+                for v in p.map:
+                    if v.length:
+                        v.set_data(self.node.get_data(v.index, v.subindex)[:v.length // 8])
+                p.transmit()
+        self._shown = self.state
+
+    # --- the power state machine -------------------------------------------------------------
+    def _on_write(self, index: int, subindex: int, od, data: bytes) -> None:
+        if index == 0x6040:
+            self._controlword(struct.unpack("<H", data)[0])
+        elif index == 0x60FF:
+            self.target = struct.unpack("<i", data)[0]
+            self._publish()
+        elif index == 0x6060 and 0x6061 in self.node.object_dictionary:
+            self.node.data_store.setdefault(0x6061, {})[0] = bytes(data)
+        elif index == 0x1017:                                          # the heartbeat (re)starts
+            period = int.from_bytes(data, "little") / 1000.0
+            self._hb_next = self.now + period if period > 0 else math.inf
+
+    def _controlword(self, cw: int) -> None:
+        rising = bool(cw & 0x80) and not self.cw & 0x80
+        self.cw = cw
+        self.controlwords.append((self.now, cw))
+        if self.state == "FAULT":
+            if rising:                                                 # 15
+                self._go("SWITCH ON DISABLED")
+                self.node.emcy.reset()
+            return
+        cmd = next((name for name, mask, value in self.COMMANDS if cw & mask == value), None)
+        nxt = self.TABLE.get((self.state, cmd))
+        if self.state == "QUICK STOP ACTIVE" and cmd == "enable operation" and self._option() in range(5, 9):
+            nxt = "OPERATION ENABLED"                                  # 16
+        if nxt is not None:
+            self._go(nxt)
+
+    def _option(self) -> int:
+        return self.value(0x605A, 0, "<h") if 0x605A in self.node.object_dictionary else 2
+
+    def _go(self, state: str) -> None:
+        if state != self.state:
+            self.states.append((self.now, state))
+        self._publish()
+
+    def _publish(self) -> None:
+        """The statusword and the velocity actual value from the state and the target."""
+        store = self.node.data_store
+        store.setdefault(0x6041, {})[0] = struct.pack("<H", self.STATUSWORD[self.state] | self.REMOTE)
+        v = self.target if self.state == "OPERATION ENABLED" else 0
+        store.setdefault(0x606C, {})[0] = struct.pack("<i", v)
+
+    def _u(self, index: int, sub: int) -> int:
+        return int.from_bytes(self.node.get_data(index, sub), "little")
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
+_CIA402_CHANNELS = itertools.count()
+
+
+class Cia402MasterRig:
+    """holocart's MotionController as the CANopen master of one `PlainCia402Device` per node of
+    the robot (mecanum4_cia402 and `sets`; `nodes`: only these) and a host (`TwistSender`), on a
+    python-can virtual channel of their own, stepped by hand at 1 kHz: the host's frames, the
+    controller's poll and tick, then every device's poll. `wire` holds every frame on the channel
+    with the step's time. Use it as a context manager (the buses are closed after)."""
+
+    def __init__(self, *sets: str, eds: str | Path | None = None, nodes: tuple[int, ...] | None = None):
+        self.cfg = load_robot(CIA402_CFG, list(sets))
+        self.channel = f"cia402-master-{next(_CIA402_CHANNELS)}"
+        eds = eds if eds is not None else self.cfg.drivers.cia402.eds_path()
+        ids = sorted({w.node_id for w in self.cfg.wheels})
+        self.devices = {n: PlainCia402Device(self.channel, eds, n) for n in ids if nodes is None or n in nodes}
+        self.monitor = can.Bus(interface="virtual", channel=self.channel)
+        self.bus = can.Bus(interface="virtual", channel=self.channel)
+        self.ctl = MotionController(self.cfg, self.bus)
+        self.host_bus = can.Bus(interface="virtual", channel=self.channel)
+        self.host = TwistSender(self.host_bus, self.cfg)
+        self.wire: list[tuple[float, can.Message]] = []
+        self.t = 0.0
+        self.k = 0
+        self.twist: tuple[float, float, float] | None = None
+        self._next_twist = 0.0
+
+    def __enter__(self) -> Cia402MasterRig:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for d in self.devices.values():
+            d.close()
+        for b in (self.monitor, self.bus, self.host_bus):
+            b.shutdown()
+
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            now = self.t
+            if self.twist is not None and now + 1e-12 >= self._next_twist:
+                self.host.send_twist(*self.twist, now=now)
+                self._next_twist = now + 1.0 / self.cfg.bus.protocol.command_rate_hz
+            self.ctl.poll(now)
+            self.ctl.tick(now)
+            for d in self.devices.values():
+                d.poll(now)
+            while (m := self.monitor.recv(0.0)) is not None:
+                self.wire.append((now, m))
+            while self.host_bus.recv(0.0) is not None:
+                pass
+            self.k += 1
+            self.t = round(self.k * 0.001, 9)
+
+    def run(self, seconds: float) -> None:
+        self.step(round(seconds / 0.001))
+
+    def run_until(self, what: str, pred: Callable[[], object], max_s: float) -> float:
+        """Step until pred() holds (its time), or fail the test naming `what`."""
+        end = self.t + max_s
+        while not pred():
+            if self.t > end:
+                pytest.fail(f"{what}: not within {max_s} s (t={self.t:.3f}, controller {self.ctl.state_name}, "
+                            f"devices {[d.state for d in self.devices.values()]})", pytrace=False)
+            self.step()
+        return self.t
+
+    def command(self, name: str) -> None:
+        self.host.command(name, now=self.t)
+
+    def estop(self) -> None:
+        self.host.estop(now=self.t)
+
+    def stream(self, vx: float, vy: float, wz: float) -> None:
+        self.twist = (vx, vy, wz)
+        self._next_twist = self.t
+
+    def stop_stream(self) -> None:
+        self.twist = None
+
+    def sent(self, can_id: int, after: float = -1.0) -> list[tuple[float, bytes]]:
+        """(step time, data) of every frame with this id on the wire after `after`."""
+        return [(t, bytes(m.data)) for t, m in self.wire if m.arbitration_id == can_id and t > after]
+
+    def booted(self) -> bool:
+        return all(p == "run" for p in self.ctl.client.counters()["phase"].values())

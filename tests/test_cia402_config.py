@@ -88,3 +88,58 @@ def test_an_unreadable_eds_is_one_line_and_exit_2_from_check(tmp_path, capsys):
     assert main(["check", CFG, "--set", f"drivers.cia402.eds={bad}"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"holocart: {bad}: not a readable EDS") and "\n" not in err
+
+
+# --- an EDS that is not holocart's: tests/data/eds/vendor_style_402.eds ----------------------------
+#: a drive vendor's kind of EDS (its header says how it differs from configs/eds/holocart402.eds):
+#: modes 1 and 3 only, mapping records of 2 entries, no RPDO event timer, heartbeat off by default
+VENDOR = "tests/data/eds/vendor_style_402.eds"
+VENDOR_SETS = ["--set", f"drivers.cia402.eds={VENDOR}", "--set", "drivers.cia402.mode=profile_velocity",
+               "--set", "drivers.cia402.velocity_units_per_rad_s=1814.3663"]     # 0.1 rpm of the motor
+
+
+def without(text: str, *sections: str) -> str:
+    """The EDS text without these objects (each `[XXXX]` section and its `[XXXXsubN]` ones)."""
+    keep = []
+    drop = False
+    for line in text.splitlines(keepends=True):
+        if line.startswith("["):
+            name = line.strip()[1:-1].upper()
+            drop = any(name == s or name.startswith(f"{s}SUB") for s in sections)
+        if not drop:
+            keep.append(line)
+    return "".join(keep)
+
+
+def test_holocart_check_takes_a_vendor_style_eds_and_packs_the_pdos_into_its_mapping_records(capsys):
+    from holocart.firmware.profiles.cia402.client import pdo_layout
+
+    assert main(["check", CFG, *VENDOR_SETS]) == 0
+    out = capsys.readouterr().out
+    rows = {line.split()[0]: line.split() for line in out.splitlines() if line.startswith(("TPDO", "RPDO"))}
+    # TPDO1's record has 2 entries: statusword + mode display; velocity and position in TPDO2, torque in TPDO3
+    assert {k: v[4] for k, v in rows.items()} == {"RPDO1": "6", "TPDO1": "3", "TPDO2": "8", "TPDO3": "2"}
+    cfg = load_robot(CFG, VENDOR_SETS[1::2])
+    plan = pdo_layout(cfg)[0]
+    assert [(cob, [e[0] for e in ents]) for cob, ents in plan.tpdos] == [
+        (0x181, [0x6041, 0x6061]), (0x281, [0x606C, 0x6064]), (0x381, [0x6077])]
+    assert [(cob, [e[0] for e in ents]) for cob, ents in plan.rpdos] == [(0x201, [0x6040, 0x60FF])]
+
+
+@pytest.mark.parametrize("change,sets,reason", [
+    (None, ["drivers.cia402.mode=cyclic_sync_velocity"],
+     "0x6502 supported drive modes 0x00000005 lacks mode 9 (cyclic synchronous velocity), which "
+     "drivers.cia402.mode asks for; the drive has 1 profile position, 3 profile velocity"),
+    (("60FF",), [], "the EDS lacks 0x60FF target velocity (a CiA 402 velocity drive needs them)"),
+    (("1801", "1802", "1803", "1A01", "1A02", "1A03"), [],
+     "node 1 needs 1 RPDOs and 3 TPDOs (mapping records of [2, 2, 2, 2] and [2] entries), the EDS has 4 and 1"),
+])
+def test_check_names_what_a_vendor_style_eds_lacks_in_one_line(tmp_path, capsys, change, sets, reason):
+    eds = VENDOR
+    if change is not None:
+        eds = tmp_path / "drive.eds"
+        eds.write_text(without(open(VENDOR).read(), *change))
+    args = ["--set", f"drivers.cia402.eds={eds}", "--set", "drivers.cia402.mode=profile_velocity"]
+    assert main(["check", CFG, *args, *[a for s in sets for a in ("--set", s)]]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith(f"holocart: {eds}: ") and reason in err, err

@@ -266,3 +266,44 @@ def test_the_dual_axis_eds_drives_both_channels_through_one_state_machine(channe
             net.sync.stop()
             net.disconnect()
             other_bus.shutdown()
+
+
+def test_basenode402_enables_an_emulated_drive_built_from_a_vendor_style_eds(channel):
+    """tests/data/eds/vendor_style_402.eds: another identity, event-driven default PDOs (RPDO1 =
+    controlword + mode, RPDO2 = controlword + target velocity, TPDO1 = statusword + mode display,
+    TPDO2 = position + velocity on event timers), heartbeat off until written, modes 1 and 3."""
+    eds = "tests/data/eds/vendor_style_402.eds"
+    with RealTimeDrive(channel, f"drivers.cia402.eds={eds}", "drivers.cia402.mode=profile_velocity",
+                       "drivers.cia402.velocity_units_per_rad_s=1814.3663") as d:
+        net, node = master(channel, eds)
+        try:
+            # as a master boots it: reset communication, the boot-up, then the heartbeat it wants
+            node.nmt.send_command(0x82)
+            node.nmt.wait_for_bootup(GENEROUS_S)
+            assert (node.sdo[0x1018][1].raw, node.sdo[0x1018][2].raw) == (0x000004D2, 0x56440030)
+            assert node.sdo[0x1017].raw == 0                              # the EDS's default: no heartbeat
+            node.sdo[0x1017].raw = 50
+            assert node.nmt.wait_for_heartbeat(GENEROUS_S) == "PRE-OPERATIONAL"
+            # of holocart's modes (3, 9) only those the EDS lists (1, 3)
+            assert node.sdo[0x6502].raw == 0x00000004
+            net.sync.start(0.01)
+            node.nmt.state = "OPERATIONAL"
+            wait_for(lambda: d.drv.wire.nmt == 0x05, "OPERATIONAL")
+            node.setup_402_state_machine()
+            assert node.is_op_mode_supported("PROFILED VELOCITY")
+            assert not node.is_op_mode_supported("CYCLIC SYNCHRONOUS VELOCITY")
+            assert 0x6060 in node.rpdo_pointers and node.tpdo[2].trans_type == 255
+            node.op_mode = "PROFILED VELOCITY"                            # through RPDO1, as the EDS maps it
+            node.state = "OPERATION ENABLED"
+            assert node.state == "OPERATION ENABLED" and d.drv.enabled
+            target = d.drv.wire.units.velocity(8.0)
+            rp2 = node.rpdo_pointers[0x60FF].pdo_parent                   # RPDO2: controlword + target velocity
+            rp2[0x6040].raw = 0x0F
+            rp2[0x60FF].raw = target
+            rp2.transmit()
+            wait_for(lambda: abs(node.tpdo_values.get(0x606C, 0) - target) <= 0.02 * target
+                     and node.statusword & 0x0400, "0x606C at the target (TPDO2's event timer)")
+            assert abs(d.drv.speed_rad_s - 8.0) < 0.2
+        finally:
+            net.sync.stop()
+            net.disconnect()

@@ -8,20 +8,23 @@ receive handler stores.
   identity (0x1018 vendor and product) checked against the EDS, then expedited SDO downloads,
   one in flight per node: modes of operation (0x6060), quick stop and abort connection options
   (0x605A, 0x6007), the PDO maps (below) with RPDO1's event timer = `drivers.watchdog_timeout_s`
-  (the drive's RPDO deadline), 0x1017 and 0x1016. Communication objects whose EDS value is
+  (the drive's RPDO deadline), 0x1017 and 0x1016; only objects and sub-indices the EDS has (a
+  vendor's leaves optional ones out). Communication objects whose EDS value is
   already what the master wants are not written: a reset communication has just restored them
   (what keeps the boot of holocart's own drives within a few SYNC periods). Then NMT start. A
   boot-up from a started node (it rebooted) restarts its boot; an SDO abort is logged and the
   node's boot fails (its wheels report FAULT with the abort's code).
-- The PDO maps, packed in order into as few PDOs of at most 8 bytes as the objects need
-  (`pdo_layout`): RPDOs controlword 0x6040 and target velocity 0x60FF per channel; TPDOs on
+- The PDO maps, packed in order into as few PDOs of at most 8 bytes (and of at most as many
+  entries as the EDS's mapping record has) as the objects need (`pdo_layout`): RPDOs controlword 0x6040 and target velocity 0x60FF per channel; TPDOs on
   every SYNC: statusword 0x6041, mode display 0x6061, velocity 0x606C, position 0x6064 and
   torque 0x6077 (if the EDS has it) per channel. RPDOs are event-driven in profile velocity,
   synchronous (type 1) in cyclic synchronous velocity.
 - Every SYNC period (`sync_period_ms`): the RPDOs of every started node, then SYNC (0x080). The
   master's heartbeat (0x700 + `master_node_id`, state operational) every `master_heartbeat_ms`.
 - The power state machine, one transition per SYNC period as the statusword says: ENABLE
-  steps to OPERATION ENABLED (shutdown, switch on, enable operation); DISABLE is shutdown (READY
+  steps to OPERATION ENABLED (shutdown, switch on, enable operation; an ENABLE during the
+  power-up boot waits for it: supervision is re-armed while a node's first boot lasts, at most
+  `boot_timeout_s` after the ENABLE); DISABLE is shutdown (READY
   TO SWITCH ON: no torque); QUICK_STOP and the e-stop are the quick stop command (0x605A says how
   the drive stops); CLEAR_ERRORS (the controller's RESET) is controlword 0 then the rising edge
   of bit 7.
@@ -86,18 +89,45 @@ class PdoPlan:
     n_tpdo: int
 
 
-def _pack(objs: list[Entry]) -> list[list[Entry]]:
+def _pack(objs: list[Entry], caps: list[int]) -> list[list[Entry]]:
+    """The objects in order into PDOs of at most 8 bytes and of at most caps[k] entries (the
+    mapping record's sub-indices in the EDS; a vendor's may have fewer than 8)."""
     out: list[list[Entry]] = [[]]
     for e in objs:
-        if sum(x[2] for x in out[-1]) + e[2] > 8:
+        cur = out[-1]
+        cap = caps[len(out) - 1] if len(out) <= len(caps) else 8
+        if cur and (sum(x[2] for x in cur) + e[2] > 8 or len(cur) >= cap):
             out.append([])
         out[-1].append(e)
     return out
 
 
+def _capacities(d: od.ObjectDictionary, map_base: int) -> list[int]:
+    """Per PDO the number of mapping entries its mapping record (map_base + k) has in the EDS."""
+    from canopen import objectdictionary as odm
+
+    caps = []
+    for k in range(512):
+        obj = d.get(map_base + k)
+        if obj is None or isinstance(obj, odm.ODVariable):
+            break
+        caps.append(sum(1 for s in range(1, 65) if s in obj))
+    return caps
+
+
+def _has(d: od.ObjectDictionary, index: int, sub: int) -> bool:
+    """The EDS defines this object (and sub-index): what a master may write."""
+    from canopen import objectdictionary as odm
+
+    obj = d.get(index)
+    return obj is not None and (isinstance(obj, odm.ODVariable) or sub in obj)
+
+
 def _eds(cfg: RobotConfig, node_id: int) -> od.ObjectDictionary:
     c = cfg.drivers.cia402
-    return o.load_od(c.eds_path(), node_id, c.channels_per_node)
+    d = o.load_od(c.eds_path(), node_id, c.channels_per_node)
+    o.check_mode(d, c.eds_path(), c.mode_code)
+    return d
 
 
 def pdo_layout(cfg: RobotConfig) -> list[PdoPlan]:
@@ -117,10 +147,17 @@ def pdo_layout(cfg: RobotConfig) -> list[PdoPlan]:
                 t += [(index, o.axis_sub(d, index, ch), size, slot) for ch, slot in chans]
         n_r = sum(1 for k in range(512) if o.RPDO_COM + k in d)
         n_t = sum(1 for k in range(512) if o.TPDO_COM + k in d)
-        rp, tp = _pack(r), _pack(t)
-        if len(rp) > n_r or len(tp) > n_t:
+        r_caps, t_caps = _capacities(d, o.RPDO_MAP)[:n_r], _capacities(d, o.TPDO_MAP)[:n_t]
+        empty = [f"0x{base + k:04X}" for base, caps in ((o.RPDO_MAP, r_caps), (o.TPDO_MAP, t_caps))
+                 for k, cap in enumerate(caps) if cap == 0]
+        if empty:
+            raise ProtocolError(f"{cfg.drivers.cia402.eds_path()}: the PDO mapping record {empty[0]} has no "
+                                "mapping entries (sub-index 1..)")
+        rp, tp = _pack(r, r_caps), _pack(t, t_caps)
+        if len(rp) > min(n_r, len(r_caps)) or len(tp) > min(n_t, len(t_caps)):
             raise ProtocolError(f"{cfg.drivers.cia402.eds_path()}: node {node_id} needs {len(rp)} RPDOs and "
-                                f"{len(tp)} TPDOs, the EDS has {n_r} and {n_t}")
+                                f"{len(tp)} TPDOs (mapping records of {r_caps} and {t_caps} entries), the EDS "
+                                f"has {min(n_r, len(r_caps))} and {min(n_t, len(t_caps))}")
         out.append(PdoPlan(node_id, dict(chans),
                            tuple((ids.rpdo_cob(k + 1, node_id), tuple(e)) for k, e in enumerate(rp)),
                            tuple((ids.tpdo_cob(k + 1, node_id), tuple(e)) for k, e in enumerate(tp)),
@@ -161,6 +198,7 @@ class _Node:
         self.emcy = 0
         self.last_raw: dict[int, int] = {}
         self.boots = 0
+        self.started = False           # started once since power-up (its first boot is over)
         self.sdo_done = 0              # SDO transfers answered since the boot-up
 
 
@@ -213,6 +251,11 @@ class Cia402DriverClient:
         self.units = [AxisUnits(cfg, i) for i in range(ctl.n)]
         self.plans = pdo_layout(cfg)
         self.nodes = [_Node(p, _eds(cfg, p.node_id)) for p in self.plans]
+        for n in self.nodes:
+            if not _has(n.od, o.RPDO_COM, 5):
+                log.warning("%s: CANopen node %d: the EDS has no RPDO1 event timer (0x1400:5): the drive gets no "
+                            "RPDO deadline from the master (only its heartbeat consumer 0x1016 watches it)",
+                            ctl.name, n.id)
         self._node_of_slot = {slot: n for n in self.nodes for slot in n.plan.slots.values()}
         fb = ctl.feedback
         for slot in range(ctl.n):
@@ -233,6 +276,7 @@ class Cia402DriverClient:
         self._rx_trans = 1 if c.mode == "cyclic_sync_velocity" else 255
         self._speeds = [0.0] * ctl.n
         self.sdo_aborts: list[tuple[int, int, int, int]] = []   # (node, index, sub, code)
+        self._enabled_at: float | None = None      # an ENABLE before every node's first start
 
     # --- boot ---------------------------------------------------------------------------------------
     def _config(self, n: _Node) -> None:
@@ -247,8 +291,8 @@ class Cia402DriverClient:
                 q.append(("r", o.IDENTITY, sub, b""))
 
         def w(index: int, sub: int, value: int, fmt: str, comm: bool = False) -> None:
-            if index not in d:
-                return
+            if not _has(d, index, sub):
+                return          # the drive does not have it (a vendor's EDS leaves optional ones out)
             if comm and _default(d, index, sub) == (value & ((1 << (8 * struct.calcsize(fmt))) - 1)):
                 return          # a reset communication has just restored it
             q.append(("w", index, sub, struct.pack(fmt, value)))
@@ -311,6 +355,7 @@ class Cia402DriverClient:
             else:
                 send(ids.NMT, bytes((0x01, n.id)), now)
                 n.phase = "run"
+                n.started = True
                 log.info("%s: CANopen node %d configured and started", self.ctl.name, n.id)
 
     # --- in -------------------------------------------------------------------------------------------
@@ -474,6 +519,17 @@ class Cia402DriverClient:
         for n in self.nodes:
             if n.phase != "run":
                 self._step_boot(n, now)
+        if self._enabled_at is not None and self.ctl.state == self.ctl.ACTIVE:
+            # an ENABLE during the power-up boot: while a node's first boot lasts (at most
+            # boot_timeout_s after the ENABLE), supervision is re-armed before its feedback
+            # timeout could trip on a node that cannot answer yet
+            if now - self._enabled_at <= self.ccfg.boot_timeout_s and any(
+                    not n.started and n.phase != "failed" for n in self.nodes):
+                sup = self.ctl.supervision
+                if now - sup.t_active >= 0.5 * sup.timeout_s:
+                    sup.activated(now)
+            else:
+                self._enabled_at = None
         ok = True
         c = self.ccfg
         if self._next_hb is None or now + 1e-12 >= self._next_hb:
@@ -514,6 +570,8 @@ class Cia402DriverClient:
             for n in self.nodes:
                 if cmd == DriverCommand.ENABLE:
                     n.want = _ENABLE
+                    if self._enabled_at is None and not all(x.started for x in self.nodes):
+                        self._enabled_at = now
                 elif cmd == DriverCommand.DISABLE:
                     if n.want != _QUICK:
                         n.want = _DISABLE

@@ -28,9 +28,10 @@ wall clock: lockstep runs stay deterministic; `canopen`'s periodic-send API is r
   (1, 5), then SWITCH ON DISABLED (1, 2) or stays in QUICK STOP ACTIVE (5, 6); option 0 lets the
   wheel coast at once.
 - Modes 0x6060 (from power-on `drivers.cia402.mode`): profile velocity (3: the target 0x60FF
-  reached along 0x6083 / 0x6084) and cyclic synchronous velocity (9: the target at once). 0x6502 advertises exactly those two; other
-  modes are refused (SDO abort 0x06090030). Statusword bit 10: target reached (within 0x606D);
-  bit 12: in PV speed zero (within 0x606F), in CSV the target followed.
+  reached along 0x6083 / 0x6084) and cyclic synchronous velocity (9: the target at once). 0x6502
+  advertises exactly those two (of them, those the EDS's own 0x6502 lists); other modes are
+  refused (SDO abort 0x06090030). Statusword bit 10: target reached (within 0x606D); bit 12: in
+  PV speed zero (within 0x606F), in CSV the target followed.
 - 0x6064 / 0x606C / 0x6077 come from the driver's encoder count, speed estimate and current, in
   device units (units.py), per channel: a dual-axis node (`drivers.cia402.channels_per_node` 2)
   has them at sub-index 1 / 2 and drives two wheels, whose drivers share this node (the wheel on
@@ -151,6 +152,9 @@ class Cia402DriverWire:
             return
         self.eds = c.eds_path()
         self.od = o.load_od(self.eds, w.node_id, c.channels_per_node)
+        # the modes it has: holocart's (3, 9), of those the EDS lists (a user's drive may lack one)
+        eds_modes = o.eds_modes(self.od)
+        self._supported = o.SUPPORTED_MODES & (o.SUPPORTED_MODES if eds_modes is None else eds_modes)
         self.local = canopen.LocalNode(w.node_id, self.od)
         # canopen's NMT slave starts a heartbeat thread on writes to 0x1017: holocart does it
         self.local._write_callbacks.remove(self.local.nmt.on_write)
@@ -432,7 +436,7 @@ class Cia402DriverWire:
             self._controlword(int.from_bytes(data, "little"))
         elif index == o.MODE:
             mode = struct.unpack("<b", data)[0]
-            if mode not in (0, o.PV, o.CSV):
+            if mode != 0 and not (1 <= mode <= 32 and self._supported & (1 << (mode - 1))):
                 raise SdoAbortedError(ABORT_VALUE_RANGE)
             if mode != self.mode:
                 log.info("%s: mode of operation %d", self.driver.name, mode)
@@ -462,7 +466,9 @@ class Cia402DriverWire:
         if index == o.MODE_DISPLAY:
             return self.mode
         if index == o.SUPPORTED:
-            return o.SUPPORTED_MODES
+            return self._supported
+        if index == o.CONTROLWORD:
+            return self._cw
         if index == o.ERROR_REGISTER:
             return self._error_register()
         if index == o.ERROR_CODE:

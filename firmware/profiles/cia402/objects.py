@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["State", "SW_MASKS", "CW", "state_of", "statusword_of", "decode_controlword", "load_od", "axis_sub",
            "REQUIRED", "SUPPORTED_MODES", "PV", "CSV", "NMT_PREOP", "NMT_OPERATIONAL", "NMT_STOPPED",
-           "NMT_BOOTUP", "EMCY_CODES"]
+           "NMT_BOOTUP", "EMCY_CODES", "MODE_NAMES", "eds_modes", "check_mode"]
 
 # --- objects --------------------------------------------------------------------------------------
 DEVICE_TYPE, ERROR_REGISTER, COB_SYNC, COB_EMCY = 0x1000, 0x1001, 0x1005, 0x1014
@@ -157,6 +157,31 @@ def load_od(path: Path, node_id: int, channels: int = 1) -> od.ObjectDictionary:
             except ProtocolError as exc:
                 raise ProtocolError(f"{path}: {exc}") from None
     return d
+
+
+#: modes of operation (0x6060) by code, as CiA 402 names them
+MODE_NAMES = {1: "profile position", 2: "velocity", 3: "profile velocity", 4: "profile torque", 6: "homing",
+              7: "interpolated position", 8: "cyclic synchronous position", 9: "cyclic synchronous velocity",
+              10: "cyclic synchronous torque"}
+
+
+def eds_modes(d: od.ObjectDictionary) -> int | None:
+    """The EDS's 0x6502 supported drive modes (bit mode - 1), or None if it does not say."""
+    obj = d.get(SUPPORTED)
+    if not isinstance(obj, od.ODVariable):
+        return None
+    v = obj.value if obj.value is not None else obj.default
+    return int(v) if isinstance(v, int) else None
+
+
+def check_mode(d: od.ObjectDictionary, path: Path, mode: int) -> None:
+    """The mode of operation the config asks for must be one the drive lists in 0x6502."""
+    modes = eds_modes(d)
+    if modes is None or modes & (1 << (mode - 1)):
+        return
+    listed = ", ".join(f"{m} {MODE_NAMES.get(m, '(manufacturer)')}" for m in range(1, 33) if modes & (1 << (m - 1)))
+    raise ProtocolError(f"{path}: 0x6502 supported drive modes 0x{modes:08X} lacks mode {mode} ({MODE_NAMES[mode]}), "
+                        f"which drivers.cia402.mode asks for; the drive has {listed or 'none'}")
 
 
 def axis_sub(d: od.ObjectDictionary, index: int, channel: int) -> int:
