@@ -31,7 +31,6 @@ from __future__ import annotations
 import bisect
 import itertools
 import math
-import shutil
 import signal
 import subprocess
 import struct
@@ -44,7 +43,7 @@ import can
 import canopen
 import pytest
 from fakes import FirstOrderMotor, RecordingBus
-from vcan_tools import CANDUMP_LINE, can_utils
+from vcan_tools import CANDUMP_LINE, can_utils, holocart_cmd
 
 from holocart.bus import djiesc
 from holocart.bus.codec import protocol
@@ -491,15 +490,6 @@ UML_REPORT_TICKS = round(UML_CFG.controller.loop_rate_hz / UML_CFG.controller.st
 
 DEADLINE_S = 30.0           # any single wait (node start-up inside UML takes a few seconds)
 POLL_S = 0.05               # polling interval of the waits
-
-
-def holocart_cmd() -> list[str]:
-    """The `holocart` console script next to this interpreter (or on PATH), else `python -m` its module."""
-    here = Path(sys.executable).with_name("holocart")
-    if here.exists():
-        return [str(here)]
-    found = shutil.which("holocart")
-    return [found] if found else [sys.executable, "-m", "holocart.sim.cli.main"]
 
 
 def poll_until(what: str, read: Callable[[], None], pred: Callable[[], object], alive: Callable[[], None],

@@ -23,8 +23,7 @@ from pathlib import Path
 
 import cantools
 import pytest
-from rigs import holocart_cmd
-from vcan_tools import can_utils, kill_all, read_candump
+from vcan_tools import kill_all, read_candump, spawn, start_capture_and_drivers
 
 pytestmark = pytest.mark.vcan
 
@@ -63,20 +62,12 @@ def test_a_python_can_chassis_client_drives_the_emulated_c620s_on_vcan0(vcan_cha
     from holocart.firmware.config import load_robot
 
     load_robot(CONFIG, SETS)                          # (the settings are a valid robot)
-    cap_path = tmp_path / "capture.log"
     script = tmp_path / "client.py"
     script.write_text(CLIENT)
     procs: dict[str, subprocess.Popen] = {}
-    logs = {n: tmp_path / f"{n}.log" for n in ("candump", "drivers", "client")}
     try:
-        with open(cap_path, "wb") as out, open(logs["candump"], "wb") as err:
-            procs["candump"] = subprocess.Popen([can_utils("candump"), "-L", vcan_channel], stdout=out, stderr=err)
-        with open(logs["drivers"], "wb") as log:
-            procs["drivers"] = subprocess.Popen(holocart_cmd() + ["drivers", str(CONFIG), "--bus", f"socketcan:{vcan_channel}"]
-                                                + NODE_ARGS, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
-        with open(logs["client"], "wb") as log:
-            procs["client"] = subprocess.Popen([sys.executable, str(script), vcan_channel, str(AMPS), str(STREAM_S)],
-                                               stdout=log, stderr=subprocess.STDOUT)
+        cap_path, logs = start_capture_and_drivers(vcan_channel, tmp_path, CONFIG, NODE_ARGS, procs)
+        spawn(procs, logs, "client", [sys.executable, str(script), vcan_channel, str(AMPS), str(STREAM_S)], tmp_path)
         assert procs["client"].wait(timeout=DEADLINE_S * 2) == 0, logs["client"].read_text()
         assert "done [1, 2, 3, 4]" in logs["client"].read_text()
         t_quiet = time.monotonic()

@@ -21,8 +21,7 @@ from pathlib import Path
 
 import pytest
 from odrive_rig import peer_db
-from rigs import holocart_cmd
-from vcan_tools import can_utils, kill_all, read_candump
+from vcan_tools import holocart_cmd, kill_all, read_candump, spawn, start_capture_and_drivers
 
 pytestmark = pytest.mark.vcan
 
@@ -81,21 +80,13 @@ def test_a_python_can_client_drives_the_emulated_odrives_on_vcan0(vcan_channel, 
     cfg = load_robot(CONFIG, SETS)
     nodes = [w.node_id for w in cfg.wheels]
     signs = [-1.0 if w.inverted else 1.0 for w in cfg.wheels]
-    cap_path = tmp_path / "capture.log"
     script = tmp_path / "client.py"
     script.write_text(CLIENT)
     procs: dict[str, subprocess.Popen] = {}
-    logs = {n: tmp_path / f"{n}.log" for n in ("candump", "drivers", "client")}
     try:
-        with open(cap_path, "wb") as out, open(logs["candump"], "wb") as err:
-            procs["candump"] = subprocess.Popen([can_utils("candump"), "-L", vcan_channel], stdout=out, stderr=err)
-        with open(logs["drivers"], "wb") as log:
-            procs["drivers"] = subprocess.Popen(holocart_cmd() + ["drivers", str(CONFIG), "--bus", f"socketcan:{vcan_channel}"]
-                                                + NODE_ARGS, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
-        with open(logs["client"], "wb") as log:
-            procs["client"] = subprocess.Popen([sys.executable, str(script), vcan_channel, ",".join(map(str, nodes)),
-                                                ",".join(map(str, signs)), str(VEL), "3.0"],
-                                               stdout=log, stderr=subprocess.STDOUT)
+        cap_path, logs = start_capture_and_drivers(vcan_channel, tmp_path, CONFIG, NODE_ARGS, procs)
+        spawn(procs, logs, "client", [sys.executable, str(script), vcan_channel, ",".join(map(str, nodes)),
+                                      ",".join(map(str, signs)), str(VEL), "3.0"], tmp_path)
         assert procs["client"].wait(timeout=DEADLINE_S * 2) == 0, logs["client"].read_text()
         assert "done [0, 1, 2, 3]" in logs["client"].read_text()
         t_quiet = time.monotonic()
@@ -170,17 +161,11 @@ def test_holocart_controller_drives_the_emulated_odrives_on_vcan0(vcan_channel, 
     want = [(-1 if w.inverted else 1) * v * cfg.wheel_motor(i).gear_ratio / (2 * 3.141592653589793)
             for i, (w, v) in enumerate(zip(cfg.wheels, cfg.kinematics().ik(*twist)))]
     state = host_protocol(cfg.host_id_base)["ControllerState"]
-    cap_path = tmp_path / "capture.log"
     procs: dict[str, subprocess.Popen] = {}
-    logs = {n: tmp_path / f"{n}.log" for n in ("candump", "drivers", "controller")}
     bus = f"socketcan:{vcan_channel}"
     try:
-        with open(cap_path, "wb") as out, open(logs["candump"], "wb") as err:
-            procs["candump"] = subprocess.Popen([can_utils("candump"), "-L", vcan_channel], stdout=out, stderr=err)
-        for name in ("drivers", "controller"):
-            with open(logs[name], "wb") as log:
-                procs[name] = subprocess.Popen(holocart_cmd() + [name, str(CONFIG), "--bus", bus] + args,
-                                               stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+        cap_path, logs = start_capture_and_drivers(vcan_channel, tmp_path, CONFIG, args, procs)
+        spawn(procs, logs, "controller", holocart_cmd() + ["controller", str(CONFIG), "--bus", bus] + args, tmp_path)
         # both up: the axes' heartbeats and the controller's state on the wire
         end = time.monotonic() + DEADLINE_S
         while not ({n << 5 | 0x01 for n in nodes} | {state.frame_id}) <= {f for _t, f, _d in read_candump(cap_path)}:
