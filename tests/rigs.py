@@ -906,7 +906,8 @@ class PlainCia402Device:
       transmission type 0..240, at the next SYNC), TPDOs of types 1..240 go out every n-th SYNC;
     - the power state machine of CiA 402 (IEC 61800-7-201, its table of commands and transitions,
       `TABLE`) on every controlword write, the fault reset on the rising edge of bit 7; the quick
-      stop finishes at the SYNC after a TPDO showed it, as 0x605A says (1..4: SWITCH ON DISABLED; 5..8: stay);
+      stop finishes at the SYNC after a TPDO showed it, as 0x605A says (0..4: then SWITCH ON
+      DISABLED; 5..8: it stays);
     - 0x606C echoes the target velocity 0x60FF while OPERATION ENABLED (else 0), 0x6061 echoes
       0x6060; `fault(code)` is a device fault: FAULT REACTION ACTIVE with an EMCY, FAULT one SYNC
       after a TPDO showed it; the fault reset sends the error reset EMCY.

@@ -153,8 +153,8 @@ def test_holocart_controller_is_the_canopen_master_of_holocart_drivers_on_vcan0(
     assert active and set(active) == {1}, active[:10]                     # ACTIVE throughout the twist
     ik = cfg.kinematics().ik(*TWIST)
     for slot, (w, n) in enumerate(zip(cfg.wheels, nodes)):
-        mine = [(t, fid, d) for t, fid, d in frames
-                if fid in (0x700 + n, 0x600 + n, 0x580 + n, 0x200 + n, 0x180 + n) or (fid == 0 and d[1:] == bytes((n,)))]
+        mine = [(t, fid, d) for t, fid, d in frames if fid in (0x700 + n, 0x600 + n, 0x580 + n, 0x200 + n, 0x180 + n)
+                or (fid == 0 and d[1:] == bytes((n,)))]
         kinds = [(fid, d) for _t, fid, d in mine]
         # the master's boot: NMT reset communication, the boot-up, SDO transfers each answered, NMT start
         reset = kinds.index((0x000, bytes((0x82, n))))

@@ -5,29 +5,28 @@ Nothing here waits: every step is a frame sent in the controller's tick, every a
 receive handler stores.
 
 - Boot, per node: NMT reset communication, the boot-up awaited (`boot_timeout_s`, then again),
-  identity (0x1018 vendor and product) checked against the EDS, then expedited SDO downloads,
-  one in flight per node: modes of operation (0x6060), quick stop and abort connection options
-  (0x605A, 0x6007), the PDO maps (below) with RPDO1's event timer = `drivers.watchdog_timeout_s`
-  (the drive's RPDO deadline), 0x1017 and 0x1016; only objects and sub-indices the EDS has (a
-  vendor's leaves optional ones out). Communication objects whose EDS value is
-  already what the master wants are not written: a reset communication has just restored them
-  (what keeps the boot of holocart's own drives within a few SYNC periods). Then NMT start. A
-  boot-up from a started node (it rebooted) restarts its boot; an SDO abort is logged and the
-  node's boot fails (its wheels report FAULT with the abort's code).
-- The PDO maps, packed in order into as few PDOs of at most 8 bytes (and of at most as many
-  entries as the EDS's mapping record has) as the objects need (`pdo_layout`): RPDOs controlword 0x6040 and target velocity 0x60FF per channel; TPDOs on
-  every SYNC: statusword 0x6041, mode display 0x6061, velocity 0x606C, position 0x6064 and
-  torque 0x6077 (if the EDS has it) per channel. RPDOs are event-driven in profile velocity,
-  synchronous (type 1) in cyclic synchronous velocity.
+  identity (0x1018 vendor and product) checked against the EDS, then expedited SDO downloads, one in
+  flight per node: modes of operation (0x6060), quick stop and abort connection options (0x605A,
+  0x6007), the PDO maps (below) with RPDO1's event timer = `drivers.watchdog_timeout_s` (the drive's
+  RPDO deadline), 0x1017 and 0x1016; only objects and sub-indices the EDS has (a vendor's leaves
+  optional ones out). Communication objects whose EDS value is already what the master wants are not
+  written: a reset communication has just restored them (what keeps the boot of holocart's own
+  drives within a few SYNC periods). Then NMT start. A boot-up from a started node (it rebooted)
+  restarts its boot; an SDO abort is logged and the node's boot fails (its wheels report FAULT with
+  the abort's code).
+- The PDO maps, packed in order into as few PDOs of at most 8 bytes (and of at most as many entries
+  as the EDS's mapping record has) as the objects need (`pdo_layout`): RPDOs controlword 0x6040 and
+  target velocity 0x60FF per channel; TPDOs on every SYNC: statusword 0x6041, mode display 0x6061,
+  velocity 0x606C, position 0x6064 and torque 0x6077 (if the EDS has it) per channel. RPDOs are
+  event-driven in profile velocity, synchronous (type 1) in cyclic synchronous velocity.
 - Every SYNC period (`sync_period_ms`): the RPDOs of every started node, then SYNC (0x080). The
   master's heartbeat (0x700 + `master_node_id`, state operational) every `master_heartbeat_ms`.
-- The power state machine, one transition per SYNC period as the statusword says: ENABLE
-  steps to OPERATION ENABLED (shutdown, switch on, enable operation; an ENABLE during the
-  power-up boot waits for it: supervision is re-armed while a node's first boot lasts, at most
-  `boot_timeout_s` after the ENABLE); DISABLE is shutdown (READY
-  TO SWITCH ON: no torque); QUICK_STOP and the e-stop are the quick stop command (0x605A says how
-  the drive stops); CLEAR_ERRORS (the controller's RESET) is controlword 0 then the rising edge
-  of bit 7.
+- The power state machine, one transition per SYNC period as the statusword says: ENABLE steps to
+  OPERATION ENABLED (shutdown, switch on, enable operation; an ENABLE during the power-up boot waits
+  for it: supervision is re-armed while a node's first boot lasts, at most `boot_timeout_s` after
+  the ENABLE); DISABLE is shutdown (READY TO SWITCH ON: no torque); QUICK_STOP and the e-stop are
+  the quick stop command (0x605A says how the drive stops); CLEAR_ERRORS (the controller's RESET) is
+  controlword 0 then the rising edge of bit 7.
 - In: TPDOs (positions unwrapped from int32, odometry in device position units), EMCY (the code
   is the wheel's error word until an error reset EMCY, and is logged with CANopen's description),
   heartbeats (status; a node not OPERATIONAL reports DISABLED). Supervision: a heartbeat older
@@ -251,11 +250,9 @@ class Cia402DriverClient:
         self.units = [AxisUnits(cfg, i) for i in range(ctl.n)]
         self.plans = pdo_layout(cfg)
         self.nodes = [_Node(p, _eds(cfg, p.node_id)) for p in self.plans]
-        for n in self.nodes:
-            if not _has(n.od, o.RPDO_COM, 5):
-                log.warning("%s: CANopen node %d: the EDS has no RPDO1 event timer (0x1400:5): the drive gets no "
-                            "RPDO deadline from the master (only its heartbeat consumer 0x1016 watches it)",
-                            ctl.name, n.id)
+        if not all(_has(n.od, o.RPDO_COM, 5) for n in self.nodes):
+            log.warning("%s: %s has no RPDO1 event timer (0x1400:5): the drives get no RPDO deadline from the "
+                        "master (only their heartbeat consumer 0x1016 watches it)", ctl.name, c.eds_path())
         self._node_of_slot = {slot: n for n in self.nodes for slot in n.plan.slots.values()}
         fb = ctl.feedback
         for slot in range(ctl.n):
