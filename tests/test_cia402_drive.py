@@ -272,3 +272,24 @@ def test_a_constant_csv_target_is_reached_with_the_rpdo_deadline_off():
         r.rpdo(cw, target)
     r.step(n=300)
     assert r.drv.watchdog.timeout_s == float("inf") and abs(r.drv.speed_rad_s - 4.0) < 0.1
+
+
+def test_a_filtered_bus_gets_only_the_drives_own_frames_not_the_other_nodes():
+    """Wired as `holocart drivers` wires it on SocketCAN (sim.bench.nodes.accept_only_own_frames),
+    the drive re-programs the filters as it (re)binds: NMT, SYNC, its SDO and RPDOs (and the
+    heartbeats 0x1016 watches) pass; the other drives' PDOs, SDOs, heartbeats and EMCYs stay in the
+    kernel."""
+    r = Rig()
+    r.bus.set_filters(r.drv.acceptance_filters())
+    assert 0x182 in {f["can_id"] for f in r.bus.filters}                  # (at first: what the node handles)
+    r.step(msg(0, b"\x82\x01"))                                             # reset communication: rebound
+    r.step(n=2)
+    r.start()
+    passed = {f["can_id"] for f in r.bus.filters}
+    assert {0x000, 0x080, 0x601, RPDO1} <= passed
+    others = {base + n for n in (2, 3, 4) for base in (0x080, 0x180, 0x200, 0x280, 0x580, 0x600, 0x700)}
+    assert not passed & others
+    # on a bus that filters nothing the other nodes' frames are still ignored, not rejected
+    r.bus.set_filters(None)
+    r.step(msg(0x182, bytes(7)), msg(0x702, b"\x05"))
+    assert r.drv.rejected_since(0) == 0 and r.drv.rx_ignored >= 2

@@ -95,13 +95,17 @@ def test_a_canopen_master_in_another_process_drives_an_emulated_drive_on_vcan0(v
     assert proc.returncode == 0, logs["drivers"].read_text()[-3000:]
 
 
-#: the second rehearsal at 100 Hz: the controller's loop (and a SYNC every tick), the drivers' loop
-#: and the plant step; supervision, the RPDO deadline and the heartbeats with room for UML's stalls
-#: of one process while the other runs (each pauses over its own, --max-gap-ms)
+#: the second rehearsal at 100 Hz (the controller's and the drivers' loops, the plant step) with a
+#: SYNC every other controller tick and the host frames at their defaults: in UML one CPU runs both
+#: processes and every frame costs a slow syscall in each of them (the controller reads them all),
+#: so fewer frames per second keep both near their rate. Supervision, the RPDO deadline and the
+#: heartbeats with room for the stalls of one process while the other runs: each pauses its own
+#: clock over its own stalls (--max-gap-ms), so a starved drivers process's heartbeat timer runs
+#: slow against the controller's clock
 TWO_SETS = ["drivers.loop_rate_hz=100", "plant.step_s=0.005", "motor.encoder_cpr=512",
-            "controller.loop_rate_hz=100", "controller.odometry_rate_hz=50", "controller.state_rate_hz=20",
-            "controller.feedback_timeout_s=0.3", "drivers.watchdog_timeout_s=0.5",
-            "drivers.cia402.heartbeat_ms=200", "drivers.cia402.heartbeat_consumer_ms=1500"]
+            "controller.loop_rate_hz=100", "drivers.cia402.sync_period_ms=20", "controller.odometry_rate_hz=20",
+            "controller.feedback_timeout_s=1.0", "drivers.watchdog_timeout_s=1.0",
+            "drivers.cia402.heartbeat_ms=500", "drivers.cia402.heartbeat_consumer_ms=3000"]
 TWIST = (0.1, 0.3, 0.0)          # wheels both ways: front_left and rear_right backwards
 
 
@@ -149,8 +153,9 @@ def test_holocart_controller_is_the_canopen_master_of_holocart_drivers_on_vcan0(
     twists = [t for t, fid, _d in frames if fid == twist_id]
     assert twists, "no TwistCommand on the wire"
     t0, t1 = min(twists), max(twists)
-    active = [state.decode(d)["state"] for t, fid, d in frames if fid == state.frame_id and t0 + 0.5 < t < t1]
-    assert active and set(active) == {1}, active[:10]                     # ACTIVE throughout the twist
+    active = [state.decode(d) for t, fid, d in frames if fid == state.frame_id and t0 + 0.5 < t < t1]
+    assert active and {v["state"] for v in active} == {1}, (                # ACTIVE throughout the twist
+        [v for v in active if v["state"] != 1][:2], logs["controller"].read_text()[-3000:])
     ik = cfg.kinematics().ik(*TWIST)
     for slot, (w, n) in enumerate(zip(cfg.wheels, nodes)):
         mine = [(t, fid, d) for t, fid, d in frames if fid in (0x700 + n, 0x600 + n, 0x580 + n, 0x200 + n, 0x180 + n)

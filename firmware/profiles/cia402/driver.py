@@ -232,7 +232,11 @@ class Cia402DriverWire:
         if refilter is not None:
             refilter()
         elif getattr(drv.bus, "filters", None):      # whoever wired the node filters its bus
-            drv.bus.set_filters(drv.acceptance_filters())
+            # ... with what the node reads: the other nodes' frames (counted as ignored where a bus
+            # delivers everything) stay in the kernel, which a slow host's drivers process needs:
+            # four drives' sockets each receiving every frame on the bus fall behind and drop SYNCs
+            foreign = {i for i, fn in h.items() if fn == self._ignore}
+            drv.bus.set_filters([f for f in drv.acceptance_filters() if f["can_id"] not in foreign])
 
     # --- power-on, resets, NMT -------------------------------------------------------------------------
     def _power_on(self, now: float) -> None:
