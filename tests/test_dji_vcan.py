@@ -117,7 +117,11 @@ def test_a_python_can_chassis_client_drives_the_emulated_c620s_on_vcan0(vcan_cha
                 rpm_during.append(rpm)
                 assert abs(cur * 20 / 16384) <= AMPS + 0.01
         assert rpm_during and all(r * sign > 0 for r in rpm_during), (esc_id, rpm_during[:5])
-        # the unwrapped angle and the rpm agree: the rotor turned the way the current pushes it
+        # the unwrapped angle and the rpm agree: the rotor turned the way the current pushes it, and
+        # never further than its rpm takes it over the capture's wall time; it may turn less, since
+        # `holocart drivers` pauses its world over host stalls (--max-gap-ms: in UML under load the
+        # capture's wall time overstates the drivers' time by up to a quarter, measured)
         mean_rps = sum(rpm_during) / len(rpm_during) / 60
         window = (t1 - (t0 + 0.5))
-        assert moved * sign > 1.0 and moved == pytest.approx(mean_rps * window, rel=0.15), (esc_id, moved, mean_rps)
+        expect = mean_rps * window * sign
+        assert moved * sign > 1.0 and 0.5 * expect <= moved * sign <= 1.15 * expect, (esc_id, moved, mean_rps)
