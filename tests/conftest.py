@@ -7,8 +7,17 @@ import socket
 from collections.abc import Iterator
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 from rigs import DriverRig, RemoteRig, VcanRig, close_buses
+
+# --------------------------------------------------------------------------
+# Hypothesis judges logic, never the machine's speed: no per-example deadline
+# (200 ms by default) and no too-slow health check, in every test that does
+# not say otherwise. The suite must pass with every core busy (tests/run.sh
+# runs one worker per CPU).
+settings.register_profile("holocart", deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("holocart")
 
 # --------------------------------------------------------------------------
 # python-can's own configuration (CAN_INTERFACE / CAN_CHANNEL / CAN_BITRATE /
@@ -101,6 +110,11 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if "vcan_channel" in getattr(item, "fixturenames", ()) and item.get_closest_marker("vcan") is None:
             item.add_marker(pytest.mark.vcan)
+    # Under pytest-xdist (tests/run.sh's host part) every worker collects the same list and the
+    # long-running tests (marked slow) go first, so that none starts last while the other workers
+    # have nothing left to do. A run in one process keeps the files' order.
+    if hasattr(config, "workerinput"):
+        items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 # --------------------------------------------------------------------------
 # The rigs (tests/rigs.py: in-process nodes under a simulated clock, and the

@@ -4,12 +4,16 @@
 #     bash tests/run.sh [PYTEST_ARGS...]      e.g. -x, -k name, -v
 #
 #  1. pip install -e '.[test]'
-#  2. pytest -m "not vcan" on the host
+#  2. pytest -m "not vcan" on the host, on every CPU: pytest-xdist's
+#     `-n logical --dist worksteal` (one worker process per CPU; the tests
+#     marked slow start first, see tests/conftest.py)
 #  3. pytest -m vcan with HOLOCART_REQUIRE_VCAN=1 (a missing vcan0 fails
 #     instead of skipping): directly if a native vcan0 is up, else inside
 #     User-Mode Linux through .ci/uml-vcan (installing user-mode-linux, kmod
-#     and can-utils with apt-get when missing and running as root).
-# PYTEST_ARGS go to both pytest runs (don't pass -m: the split uses it).
+#     and can-utils with apt-get when missing and running as root); in one
+#     process (-n 0): its tests share vcan0 and read back all of its traffic.
+# PYTEST_ARGS go to both pytest runs (don't pass -m: the split uses it);
+# -n 0 runs the host part in one process too (as --pdb does by itself).
 # Exit status: 0 only if both parts pass ("no tests collected", pytest's
 # exit 5, counts as a pass); otherwise the failing part's pytest status.
 #
@@ -101,18 +105,20 @@ run_part() {
 }
 
 args=; [ $# -gt 0 ] && args=$(printf ' %q' "$@")
-say "host tests: pytest -m 'not vcan'$args"
-run_part host "$py" -m pytest -m "not vcan" "$@"
+# the host part in parallel (PYTEST_ARGS after: a -n of theirs wins); the
+# vcan part serial whatever PYTEST_ARGS say (-n 0 last)
+say "host tests: pytest -m 'not vcan' -n logical --dist worksteal$args"
+run_part host "$py" -m pytest -m "not vcan" -n logical --dist worksteal "$@"
 
 if [ "$mode" = native ]; then
-    say "vcan tests on native vcan0: pytest -m vcan$args"
-    HOLOCART_REQUIRE_VCAN=1 run_part vcan "$py" -m pytest -m vcan "$@"
+    say "vcan tests on native vcan0: pytest -m vcan$args -n 0"
+    HOLOCART_REQUIRE_VCAN=1 run_part vcan "$py" -m pytest -m vcan "$@" -n 0
 else
-    say "vcan tests in User-Mode Linux (.ci/uml-vcan): pytest -m vcan$args"
+    say "vcan tests in User-Mode Linux (.ci/uml-vcan): pytest -m vcan$args -n 0"
     # Like `pyenv exec`: the interpreter's own bin dir first (inside UML every
     # process start is costly, and pyenv's shims start a dozen).
     HOLOCART_REQUIRE_VCAN=1 PATH="$(dirname "$py"):$PATH" \
-        run_part vcan .ci/uml-vcan "$py" -m pytest -m vcan "$@"
+        run_part vcan .ci/uml-vcan "$py" -m pytest -m vcan "$@" -n 0
 fi
 
 # --------------------------------------------------------------- summary

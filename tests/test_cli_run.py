@@ -34,6 +34,7 @@ def write(tmp_path: Path, text: str, name: str = "s.yaml") -> str:
     return str(p)
 
 
+@pytest.mark.slow
 def test_the_demo_writes_log_telemetry_summary_and_report(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["run", MECANUM, "--out", str(out)]) == 0
@@ -138,6 +139,7 @@ def test_a_realtime_run_paces_to_the_wall_clock(tmp_path, bus):
     assert loop["ticks"] > 0 and loop["ticks"] + loop["skipped"] >= 501 and s["frames"] > 0
 
 
+@pytest.mark.slow
 def test_perf_measures_and_reports_every_figure_as_json(capsys):
     assert main(["perf", "--sim-seconds", "0.2", "--repeat", "1", "--rt-seconds", "0", "--scale-seconds", "0.05",
                  "--json"]) == 0
@@ -159,6 +161,7 @@ def test_perf_measures_and_reports_every_figure_as_json(capsys):
     assert r["goals"]["lockstep_floor_1.3"] == (ls["floor_ratio_cpu"] <= 1.3)
 
 
+@pytest.mark.slow
 def test_perf_real_time_runs_robot_controller_and_floor_in_rounds(capsys):
     assert main(["perf", "--sim-seconds", "0.1", "--repeat", "1", "--rt-seconds", "0.3", "--rt-rounds", "2",
                  "--rt-priority", "0", "--scale-seconds", "0", "--json"]) == 0

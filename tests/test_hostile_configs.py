@@ -11,6 +11,7 @@ field, and no output folder created.
 from __future__ import annotations
 
 import codecs
+import functools
 import resource
 import subprocess
 import sys
@@ -32,8 +33,10 @@ KIWI = ROOT / "configs" / "kiwi3.yaml"
 
 # --- helpers -------------------------------------------------------------------------------------
 
-def numeric_scalars(text: str) -> list[tuple[tuple, yaml.ScalarNode]]:
-    """(path, node) of every int or float scalar of a YAML document (walking the loaded data)."""
+@functools.lru_cache(maxsize=None)
+def numeric_scalars(text: str) -> tuple[tuple[tuple, yaml.ScalarNode], ...]:
+    """(path, node) of every int or float scalar of a YAML document (walking the loaded data).
+    Cached by text: the hundreds of cases of one shipped file compose it once (read only)."""
     out = []
 
     def walk(node, path):
@@ -47,7 +50,7 @@ def numeric_scalars(text: str) -> list[tuple[tuple, yaml.ScalarNode]]:
             out.append((path, node))
 
     walk(yaml.compose(text, Loader=yaml.SafeLoader), ())
-    return out
+    return tuple(out)
 
 
 def splice(text: str, node: yaml.ScalarNode, value: str) -> str:

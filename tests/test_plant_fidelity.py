@@ -22,6 +22,7 @@ REFERENCE_STEP_S = 0.000125
 MAX_DRIFT_M = 0.001
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("robot", ["mecanum4", "hex6"])
 def test_the_default_plant_step_keeps_the_demo_within_1_mm_of_a_fine_step_reference(robot):
     cfg = load_robot(CONFIGS / f"{robot}.yaml")

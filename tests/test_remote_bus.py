@@ -17,6 +17,8 @@ from __future__ import annotations
 import signal
 import socket
 import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import pytest
 
@@ -53,12 +55,13 @@ def test_controller_and_drivers_as_two_processes_through_a_python_can_remote_ser
     assert "Traceback" not in rig.output("controller")
 
 
-def _closed_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
+@contextmanager
+def _refusing_port() -> Iterator[int]:
+    """A loopback port that refuses connections: bound but not listening, and held while in use,
+    so that no other test (another pytest-xdist worker's server on port 0) can be given it."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        yield s.getsockname()[1]
 
 
 def test_remote_and_socketcand_specs_pass_through_the_bus_factory():
@@ -89,8 +92,9 @@ def test_a_bad_remote_or_socketcand_spec_is_one_line(spec, reason):
 
 def test_a_remote_bus_nobody_serves_is_one_line_with_exit_2(tmp_path):
     for cmd in (["controller", str(CONFIG)], ["drivers", str(CONFIG)], ["twist", "0.1", "0", "0"]):
-        r = subprocess.run(holocart_cmd() + cmd + ["--bus", f"remote:ws://127.0.0.1:{_closed_port()}/",
-                                                    "--duration" if cmd[0] != "twist" else "--for", "0.1"],
-                           capture_output=True, text=True, timeout=120, cwd=ROOT, stdin=subprocess.DEVNULL)
+        with _refusing_port() as port:
+            r = subprocess.run(holocart_cmd() + cmd + ["--bus", f"remote:ws://127.0.0.1:{port}/",
+                                                        "--duration" if cmd[0] != "twist" else "--for", "0.1"],
+                               capture_output=True, text=True, timeout=120, cwd=ROOT, stdin=subprocess.DEVNULL)
         assert r.returncode == 2, r.stderr
         assert r.stderr.count("\n") == 1 and "Connection refused" in r.stderr and "Traceback" not in r.stderr

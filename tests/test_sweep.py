@@ -301,6 +301,7 @@ def test_dry_run_prints_the_runs_and_their_parameters_and_runs_nothing(tmp_path,
 
 # --- running sweeps --------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_forty_runs_on_dask_local_on_local_and_alone_give_the_same_summaries(tmp_path, capsys):
     """The proof of the engines: per run, summary.json is byte for byte the same apart from the
     timing fields, on `dask-local:2`, on `local:2`, and made alone with `holocart run --set ...`
@@ -343,6 +344,7 @@ def test_forty_runs_on_dask_local_on_local_and_alone_give_the_same_summaries(tmp
     assert all(isinstance(a[k], float) for k in ("wall_s", "real_time_factor"))
 
 
+@pytest.mark.slow
 def test_a_sweep_on_a_running_dask_scheduler_with_workers_of_its_own(tmp_path, capsys):
     """`dask scheduler` and `dask worker` as a user starts them on other hosts (here: loopback),
     and `--engine dask://HOST:PORT`: the same results as the local pool."""
@@ -544,6 +546,7 @@ def test_the_shipped_sweeps_run_a_limited_slice(tmp_path, capsys):
             assert code == 1 and all(r["status"] == "fail" for r in rows)
 
 
+@pytest.mark.slow
 def test_sweep_png_is_drawn_and_matplotlib_is_imported_only_to_draw_it(tmp_path):
     spec = write_sweep(tmp_path, EIGHT)
     out = tmp_path / "out"

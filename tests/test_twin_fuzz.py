@@ -288,7 +288,7 @@ def test_driver_twins_agree_on_a_hostile_bus():
 
 
 @pytest.mark.slow
-def test_a_million_frames_per_node_change_nothing_the_twin_does_not_also_do():
-    for run in (run_controller_twins, run_driver_twins):
-        out = run(1_000_000, seed=13)
-        assert out["sent"] == 1_000_000 and len(out["states"]) == 3
+@pytest.mark.parametrize("run", [run_controller_twins, run_driver_twins], ids=["controller", "driver"])
+def test_a_million_frames_per_node_change_nothing_the_twin_does_not_also_do(run):
+    out = run(1_000_000, seed=13)
+    assert out["sent"] == 1_000_000 and len(out["states"]) == 3
