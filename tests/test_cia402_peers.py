@@ -24,6 +24,7 @@ from holocart.firmware.config import load_robot
 from holocart.firmware.driver.node import MotorDriver
 
 GENEROUS_S = 5.0
+MAX_GAP_S = 0.005     # the emulated drive's clock pauses over host stalls longer than this
 
 
 class RealTimeDrive:
@@ -39,17 +40,24 @@ class RealTimeDrive:
         self._thread = threading.Thread(target=self._run, name="drive-harness", daemon=True)
 
     def _run(self) -> None:
+        # the drive's clock follows the wall clock but pauses over host stalls (at most MAX_GAP_S
+        # per step, as `holocart drivers --max-gap-ms` does): a loaded test host must not look to
+        # the drive like a loop that stopped (a loop-overrun fault) or a silent master
         t0 = time.monotonic()
-        last = 0.0
+        wall = 0.0
+        now = 0.0
         k = 0
         while not self._stop.is_set():
             k += 1
             while time.monotonic() - t0 < k * 0.001:
                 time.sleep(0.0002)
-            now = time.monotonic() - t0
+            w = time.monotonic() - t0
+            step = min(w - wall, MAX_GAP_S)
+            wall = w
+            k = max(k, int(w / 0.001))
+            now += step
             with self.lock:
-                self.motor.step(now - last)
-                last = now
+                self.motor.step(step)
                 self.drv.poll(now)
                 self.drv.tick(now)
 

@@ -183,6 +183,8 @@ def test_the_run_id_hashes_file_contents_overrides_seed_and_version(tmp_path, mo
                     lambda kids: st.lists(kids, max_size=4), max_leaves=8))
 @example("\x85")            # NEL, a line break to a YAML reader (PyYAML wrote it raw: read back as " ")
 @example(["a\u2028b", "é"])
+@example("\n")              # a line break: written double-quoted (PyYAML's styles folded it)
+@example({"k": [1, "x\r\ny", None, 2.5]})
 def test_an_axis_value_becomes_set_text_that_parses_back_to_it(v):
     text = yaml_text(v)
     assert yaml.safe_load(text) == v
