@@ -12,7 +12,6 @@ tests check what the nodes do, not how fast the host is.
 from __future__ import annotations
 
 import math
-import signal
 import struct
 import subprocess
 import threading
@@ -20,7 +19,7 @@ import time
 from pathlib import Path
 
 import pytest
-from vcan_tools import holocart_cmd, kill_all, read_candump, spawn, start_capture_and_drivers, stop_all
+from vcan_tools import holocart_cmd, read_candump, spawn, start_capture_and_drivers, stop_nodes, stop_all
 
 from holocart.bus.hostframes import host_protocol
 from holocart.firmware.config import load_robot
@@ -142,11 +141,7 @@ def test_holocart_controller_is_the_canopen_master_of_holocart_drivers_on_vcan0(
                                              "--config", str(CONFIG)],
                            capture_output=True, text=True, timeout=2 * DEADLINE_S, cwd=ROOT)
         assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
-        for name in ("controller", "drivers"):
-            procs[name].send_signal(signal.SIGTERM)
-            assert procs[name].wait(timeout=30) == 0, logs[name].read_text()[-3000:]
-        procs["candump"].send_signal(signal.SIGINT)
-        procs["candump"].wait(timeout=10)
+        stop_nodes(procs, logs)
     finally:
         stop_all(procs)
     frames = [(t, fid, d) for t, fid, d in read_candump(cap) if d is not None]

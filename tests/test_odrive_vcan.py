@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 from odrive_rig import peer_db
-from vcan_tools import holocart_cmd, kill_all, read_candump, spawn, start_capture_and_drivers
+from vcan_tools import holocart_cmd, kill_all, read_candump, spawn, start_capture_and_drivers, stop_nodes
 
 pytestmark = pytest.mark.vcan
 
@@ -176,11 +176,7 @@ def test_holocart_controller_drives_the_emulated_odrives_on_vcan0(vcan_channel, 
         r = subprocess.run(holocart_cmd() + ["twist", *map(str, twist), "--for", "3", "--bus", bus, "--config", str(CONFIG)],
                            capture_output=True, text=True, timeout=DEADLINE_S, cwd=ROOT)
         assert r.returncode == 0, r.stderr
-        for name in ("controller", "drivers"):
-            procs[name].send_signal(signal.SIGTERM)
-            assert procs[name].wait(timeout=30) == 0, logs[name].read_text()[-3000:]
-        procs["candump"].send_signal(signal.SIGINT)
-        procs["candump"].wait(timeout=10)
+        stop_nodes(procs, logs)
     finally:
         kill_all(procs)
     frames = read_candump(cap_path)

@@ -91,6 +91,19 @@ def start_capture_and_drivers(channel: str, tmp: Path, config: Path, node_args: 
     return capture, logs
 
 
+def stop_nodes(procs: dict[str, subprocess.Popen], logs: dict[str, Path],
+               names: Sequence[str] = ("controller", "drivers")) -> None:
+    """The end of a good run: each node stopped by SIGTERM and exiting 0 (else its log's tail is
+    the failure), then candump by SIGINT (it flushes its capture on it)."""
+    import signal
+
+    for name in names:
+        procs[name].send_signal(signal.SIGTERM)
+        assert procs[name].wait(timeout=30) == 0, logs[name].read_text()[-3000:]
+    procs["candump"].send_signal(signal.SIGINT)
+    procs["candump"].wait(timeout=10)
+
+
 def stop_all(procs: dict[str, subprocess.Popen], timeout: float = 10.0) -> None:
     """End a test's processes in order: SIGINT to candump (it flushes its output on it), SIGTERM to
     the others, each waited for; whatever still runs after `timeout` is killed."""
