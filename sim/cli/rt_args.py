@@ -9,10 +9,11 @@ import os
 from holocart.firmware.errors import UsageError
 from holocart.firmware.runtime.realtime import RealtimeOptions, parse_cpus
 
-#: The whole robot in one process (`run --realtime`, `perf`): the host policy measured best on a
-#: shared 2-CPU VM (README, Performance): SCHED_FIFO 50 where granted, the last CPU, memory
-#: locked, sleeping until 100 us before each deadline (under SCHED_FIFO a sleep wakes closer to
-#: its time than under the normal scheduler, so half the nodes' default spin keeps p99 at a few us).
+#: The whole robot in one process (`run --realtime`, `perf`): the host policy measured best for it
+#: on a shared 2-CPU VM (README, Performance): SCHED_FIFO 50 where granted, the last CPU, memory
+#: locked, sleeping until 100 us before each deadline. It stays at the machine's own floor whatever
+#: else runs, within a third of a core (polling met every deadline on a quiet VM with a whole core,
+#: and missed a third of them beside another job; 200 us of spin cost 3-6 % more of a core).
 ROBOT_PRIORITY = 50
 ROBOT_SPIN_US = 100.0
 
