@@ -97,16 +97,22 @@ def wait_for(pred, what: str, timeout: float = GENEROUS_S) -> None:
         time.sleep(0.005)
 
 
+def start_402(net, node, d: RealTimeDrive) -> None:
+    """What every BaseNode402 test does after the boot-up: SYNC every 10 ms, NMT start (seen by the
+    drive), then the library's own 402 set-up (it reads the TPDO maps)."""
+    net.sync.start(0.01)
+    node.nmt.state = "OPERATIONAL"
+    wait_for(lambda: d.drv.wire.nmt == 0x05, "OPERATIONAL")
+    node.setup_402_state_machine()
+
+
 @pytest.mark.parametrize("mode,code", [("PROFILED VELOCITY", 3), ("CYCLIC SYNCHRONOUS VELOCITY", 9)])
 def test_basenode402_brings_the_drive_to_operation_enabled_and_the_target_velocity_is_reached(channel, mode, code):
     with RealTimeDrive(channel, "drivers.cia402.mode=profile_velocity") as d:
         net, node = master(channel, str(d.cfg.drivers.cia402.eds_path()))
         try:
             assert node.nmt.wait_for_heartbeat(GENEROUS_S) == "PRE-OPERATIONAL"
-            net.sync.start(0.01)
-            node.nmt.state = "OPERATIONAL"
-            wait_for(lambda: d.drv.wire.nmt == 0x05, "OPERATIONAL")
-            node.setup_402_state_machine()
+            start_402(net, node, d)
             assert node.is_op_mode_supported(mode) and not node.is_op_mode_supported("PROFILED POSITION")
             node.op_mode = mode
             assert node.op_mode == mode and d.drv.wire.mode == code
@@ -129,10 +135,7 @@ def test_basenode402_quick_stop_honours_0x605a(channel, option, final):
         net, node = master(channel, str(d.cfg.drivers.cia402.eds_path()))
         try:
             node.nmt.wait_for_heartbeat(GENEROUS_S)
-            net.sync.start(0.01)
-            node.nmt.state = "OPERATIONAL"
-            wait_for(lambda: d.drv.wire.nmt == 0x05, "OPERATIONAL")
-            node.setup_402_state_machine()
+            start_402(net, node, d)
             assert node.sdo[0x605A].raw == option
             node.state = "OPERATION ENABLED"
             node.rpdo_pointers[0x60FF].raw = round(10.0 * d.drv.wire.units.vel_per_rad_s)
@@ -154,10 +157,7 @@ def test_an_injected_fault_arrives_as_emcy_and_reset_from_fault_works(channel):
         net, node = master(channel, str(d.cfg.drivers.cia402.eds_path()))
         try:
             node.nmt.wait_for_heartbeat(GENEROUS_S)
-            net.sync.start(0.01)
-            node.nmt.state = "OPERATIONAL"
-            wait_for(lambda: d.drv.wire.nmt == 0x05, "OPERATIONAL")
-            node.setup_402_state_machine()
+            start_402(net, node, d)
             node.state = "OPERATION ENABLED"
             with d.lock:
                 d.motor.dead_encoder = True                              # the encoder stops counting
@@ -252,10 +252,7 @@ def test_the_dual_axis_eds_drives_both_channels_through_one_state_machine(channe
         net, node = master(channel, str(d.cfg.drivers.cia402.eds_path()))
         try:
             node.nmt.wait_for_heartbeat(GENEROUS_S)
-            net.sync.start(0.01)
-            node.nmt.state = "OPERATIONAL"
-            wait_for(lambda: d.drv.wire.nmt == 0x05, "OPERATIONAL")
-            node.setup_402_state_machine()
+            start_402(net, node, d)
             node.state = "OPERATION ENABLED"
             assert d.drv.enabled and drv2.enabled
             u1, u2 = d.drv.wire.units, drv2.wire.units
@@ -294,10 +291,7 @@ def test_basenode402_enables_an_emulated_drive_built_from_a_vendor_style_eds(cha
             assert node.nmt.wait_for_heartbeat(GENEROUS_S) == "PRE-OPERATIONAL"
             # of holocart's modes (3, 9) only those the EDS lists (1, 3)
             assert node.sdo[0x6502].raw == 0x00000004
-            net.sync.start(0.01)
-            node.nmt.state = "OPERATIONAL"
-            wait_for(lambda: d.drv.wire.nmt == 0x05, "OPERATIONAL")
-            node.setup_402_state_machine()
+            start_402(net, node, d)
             assert node.is_op_mode_supported("PROFILED VELOCITY")
             assert not node.is_op_mode_supported("CYCLIC SYNCHRONOUS VELOCITY")
             assert 0x6060 in node.rpdo_pointers and node.tpdo[2].trans_type == 255

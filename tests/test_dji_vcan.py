@@ -14,7 +14,6 @@ limit goes down with it.
 
 from __future__ import annotations
 
-import signal
 import struct
 import subprocess
 import sys
@@ -23,7 +22,7 @@ from pathlib import Path
 
 import cantools
 import pytest
-from vcan_tools import kill_all, read_candump, spawn, start_capture_and_drivers
+from vcan_tools import kill_all, read_candump, spawn, start_capture_and_drivers, stop_nodes
 
 pytestmark = pytest.mark.vcan
 
@@ -81,10 +80,7 @@ def test_a_python_can_chassis_client_drives_the_emulated_c620s_on_vcan0(vcan_cha
             assert procs["drivers"].poll() is None, logs["drivers"].read_text()[-3000:]
             assert time.monotonic() - t_quiet < DEADLINE_S, "the ESCs' currents never went back to 0"
             time.sleep(0.2)
-        procs["drivers"].send_signal(signal.SIGTERM)
-        assert procs["drivers"].wait(timeout=30) == 0, logs["drivers"].read_text()[-3000:]
-        procs["candump"].send_signal(signal.SIGINT)
-        procs["candump"].wait(timeout=10)
+        stop_nodes(procs, logs, ("drivers",))
     finally:
         kill_all(procs)
 

@@ -12,7 +12,6 @@ every wait polls the capture against a generous deadline.
 
 from __future__ import annotations
 
-import signal
 import struct
 import subprocess
 import sys
@@ -101,10 +100,7 @@ def test_a_python_can_client_drives_the_emulated_odrives_on_vcan0(vcan_channel, 
             assert procs["drivers"].poll() is None, logs["drivers"].read_text()[-3000:]
             assert time.monotonic() - t_quiet < DEADLINE_S, "no watchdog IDLE in the capture"
             time.sleep(0.1)
-        procs["drivers"].send_signal(signal.SIGTERM)
-        assert procs["drivers"].wait(timeout=30) == 0, logs["drivers"].read_text()[-3000:]
-        procs["candump"].send_signal(signal.SIGINT)
-        procs["candump"].wait(timeout=10)
+        stop_nodes(procs, logs, ("drivers",))
     finally:
         kill_all(procs)
 
