@@ -224,11 +224,12 @@ class FakeDrivers:
 class ControllerRig:
     """Controller + FakeDrivers + a host, on one RecordingBus under a SimClock scheduler."""
 
-    def __init__(self, cfg=CFG, tau_s: float = 0.0, drivers: bool = True, first=()):
-        """first: (name, period_s, fn(rig, now)) tasks registered before everything else."""
+    def __init__(self, cfg=CFG, tau_s: float = 0.0, drivers: bool = True, first=(), **ctl):
+        """first: (name, period_s, fn(rig, now)) tasks registered before everything else; ctl:
+        MotionController keyword arguments."""
         self.cfg = cfg
         self.bus = recording_bus()
-        self.ctl = MotionController(cfg, self.bus)
+        self.ctl = MotionController(cfg, self.bus, **ctl)
         self.clock = SimClock()
         self.sched = Scheduler(self.clock)
         self.drv = FakeDrivers(cfg, self.bus, tau_s)

@@ -213,3 +213,24 @@ def test_real_time_on_a_host_that_stalls_keeps_the_wheels_together(cfg, seed):
     want = tel["setpoints"][settled].mean(axis=0)
     assert abs(true - want).max() <= 0.02 * abs(want).max(), (true, want)
     assert abs(tel["true_heading"]).max() <= 0.005
+
+
+def test_lockstep_leaves_the_controller_stages_untimed_real_time_times_them(cfg):
+    lockstep = Bench(cfg, SHORT)
+    lockstep.run()
+    assert lockstep.controller.ticks == 401
+    assert all(s["count"] == 0 for s in lockstep.controller.stage_stats().values())
+    realtime = Bench(cfg, SHORT, realtime=True, clock=SimClock())
+    realtime.run()
+    assert all(s["count"] == 401 for s in realtime.controller.stage_stats().values())
+
+
+def test_the_last_telemetry_sample_is_the_plant_at_the_end_of_the_run(cfg):
+    b = Bench(cfg, SHORT)
+    tel = b.run().telemetry
+    x, y, heading, vx, vy, wz, speeds, slip, currents = b.plant.sample()
+    assert tel["t"][-1] == pytest.approx(0.4, abs=1e-12)
+    assert [tel[k][-1] for k in ("true_x", "true_y", "true_heading", "true_vx", "true_vy", "true_wz")] == \
+        [x, y, heading, vx, vy, wz]
+    assert list(tel["true_wheel_speeds"][-1]) == list(speeds) and list(tel["wheel_slip"][-1]) == list(slip)
+    assert list(tel["currents"][-1]) == list(currents) and vx > 0.2

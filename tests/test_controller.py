@@ -9,6 +9,7 @@ timings are exact.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import can
@@ -574,6 +575,37 @@ def test_stage_stats_time_every_stage():
         assert s["max_us"] >= s["mean_us"] >= 0.0
     r.ctl.reset_stage_stats()
     assert r.ctl.stage_stats()["ik"]["count"] == 0
+
+
+def _stage_run(**ctl) -> ControllerRig:
+    r = ControllerRig(**ctl)
+    r.log = []                       # every frame the controller sends (the fake drivers take them)
+    send = r.bus.send
+
+    def logged(msg, timeout=None):
+        r.log.append((msg.timestamp, msg.arbitration_id, bytes(msg.data)))
+        send(msg, timeout)
+    r.bus.send = logged
+    r.command("ENABLE")
+    r.stream(0.4, 0.1, 0.2)
+    r.run(0.2)
+    return r
+
+
+def test_stages_are_timed_by_the_timer_the_controller_is_given():
+    # a counter that moves 1 µs per read: each stage spans exactly two consecutive reads
+    r = _stage_run(stage_timer=itertools.count(0, 1000).__next__)
+    for name, s in r.ctl.stage_stats().items():
+        assert s["count"] == r.ctl.ticks == 201, name
+        assert s["mean_us"] == s["max_us"] == 1.0, name
+        assert s["total_us"] == 201.0, name
+
+
+def test_an_untimed_controller_books_no_stage_and_sends_what_a_timed_one_sends():
+    untimed, timed = _stage_run(stage_timer=None), _stage_run()
+    assert untimed.ctl.ticks == 201
+    assert all(s["count"] == 0 for s in untimed.ctl.stage_stats().values())
+    assert len(untimed.log) > 400 and untimed.log == timed.log
 
 
 def test_receive_time_is_the_poll_time_not_the_interface_timestamp():

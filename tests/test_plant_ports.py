@@ -213,3 +213,25 @@ def test_config_noise_applies_without_a_fault(mecanum):
 def test_unknown_fault_mode_is_rejected(mecanum):
     with pytest.raises(ValueError):
         Plant(mecanum).set_encoder_fault(0, "melted")
+
+
+@pytest.mark.parametrize("robot", ["mecanum4", "kiwi3", "hex6"])
+def test_samples_derived_in_bulk_are_exactly_what_sample_gives(robot):
+    """The bench logs raw_sample() every tick and derives the values at the end: element for
+    element sample()'s, through turns past ±pi (the heading wraps) and wheels slipping."""
+    import numpy as np
+
+    plant = Plant(with_plant(load_robot(CONFIG_DIR / f"{robot}.yaml"), initial_pose=(0.0, 0.0, 179.0)))
+    raw, want = [], []
+    for k in range(1500):
+        for i, port in enumerate(plant.ports):   # hard, changing currents: the chassis turns both ways and slips
+            port.set_current(30.0 * math.sin(0.008 * k) * (1 if i % 2 else -1) + 10.0 * math.sin(0.02 * k + i))
+        plant.step()
+        raw.append(plant.raw_sample())
+        want.append(plant.sample())
+    got = plant.derive_samples(np.array(raw, dtype=float))
+    heading = np.array([w[2] for w in want])
+    assert heading.max() > 3.0 and heading.min() < -3.0          # it did turn past ±pi
+    assert np.abs(np.array([w[7] for w in want])).max() > 1e-3   # and the wheels slipped
+    for j, column in enumerate(got):
+        assert np.array_equal(column, np.array([w[j] for w in want], dtype=float)), j

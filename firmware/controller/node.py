@@ -22,7 +22,8 @@ only decode, check and store (with `now` of the poll as the receive time, so fra
 whatever interface is used never mix time bases with the scheduler's clock); `tick(now)` does the
 work. The exceptions are the e-stop and an id clash, which latch FAULT inside the handler.
 
-Tick stages (each timed with perf_counter_ns into `stage_stats()`):
+Tick stages (each timed with the controller's `stage_timer`, perf_counter_ns unless told
+otherwise, into `stage_stats()`; `stage_timer=None` leaves them untimed):
     rx_decode  poll(): frames -> stored inputs (timed in poll, before the tick)
     inputs     lifecycle commands, auto-enable, driver supervision
     odometry   wheel angle steps -> FK -> exact arc pose; feedback speeds -> twist estimate, slip
@@ -35,8 +36,10 @@ Tick stages (each timed with perf_counter_ns into `stage_stats()`):
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
+from typing import Callable
 
 import can
 
@@ -76,6 +79,10 @@ _INACTIVE, _ACTIVE, _FAULT = ControllerState.INACTIVE, ControllerState.ACTIVE, C
 _F_ESTOP = int(ControllerFault.ESTOP)
 _F_BUS = int(ControllerFault.BUS_ERROR)
 _F_CLASH = int(ControllerFault.ID_CLASH)
+
+
+#: a nanosecond counter that always reads 0, at the cost of a C call (an untimed tick's marks)
+_ZERO = itertools.repeat(0).__next__
 
 
 class StageStats:
@@ -142,7 +149,11 @@ class MotionController(Node):
     fault_masks = {str(f.name).lower(): int(f) for f in ControllerFault}
 
     def __init__(self, cfg: RobotConfig, bus: can.BusABC, name: str = "controller",
-                 host: type[HostWire] | None = None, client: type[DriverClient] | None = None):
+                 host: type[HostWire] | None = None, client: type[DriverClient] | None = None,
+                 stage_timer: Callable[[], int] | None = time.perf_counter_ns):
+        """stage_timer: the nanosecond counter the tick's stages are timed with (an MCU's cycle
+        counter); None: untimed, stage_stats() counts nothing (the lockstep bench: in simulated
+        time the host's wall time per stage measures no deadline, and costs ~2 µs a tick)."""
 
         host_cls = host if host is not None else host_wire(cfg)
         client_cls = client if client is not None else driver_client(cfg)
@@ -184,7 +195,7 @@ class MotionController(Node):
         # --- run-time state (plain floats / preallocated lists) -----------------------------------
         self._state = _INACTIVE
         self._fault = 0
-        self._rx_now = 0.0
+        self._now = 0.0
         self._last_now: float | None = None
         # twist input (stored by the handler)
         self._tw = (0.0, 0.0, 0.0)
@@ -208,6 +219,10 @@ class MotionController(Node):
         self.estops = 0
         self.fault_log: list[tuple[float, str]] = []
         self._stages = StageStats()
+        self._timer = stage_timer
+        #: what the tick reads its stage marks from: the timer, or a counter that reads 0 (as
+        #: cheap to call; the marks are then not booked)
+        self._marks = stage_timer if stage_timer is not None else _ZERO
 
         # --- the wire: the driver client first, then the host frames (the order of periodic rows)
         self.client = client_cls(self, cfg)
@@ -217,21 +232,23 @@ class MotionController(Node):
     # receive side ("interrupt"): the wires call these; they store, the tick acts
     def poll(self, now: float, limit: int = 256) -> int:
         """Drain the bus; `now` is the receive time of every frame in this batch."""
-        t0 = time.perf_counter_ns()
-        self._rx_now = now
+        timer = self._timer
+        if timer is None:
+            return Node.poll(self, now, limit)
+        t0 = timer()
         k = Node.poll(self, now, limit)
-        self._stages.add(0, time.perf_counter_ns() - t0)
+        self._stages.add(0, timer() - t0)
         return k
 
     @property
     def rx_now(self) -> float:
         """The receive time of the frames being handled (the time of the poll)."""
-        return self._rx_now
+        return self._now
 
     def on_twist(self, vx: float, vy: float, wz: float, field: bool, seq: int) -> None:
         self._tw = (vx, vy, wz)
         self._tw_field = field
-        self._tw_time = self._rx_now
+        self._tw_time = self._now
         self._tw_new = True
         self._tw_at = len(self._pending)   # where it falls among this poll's commands
         self.last_seq = seq
@@ -249,8 +266,8 @@ class MotionController(Node):
         clear the latch when the tick applies it, nor reach the drivers)."""
         self.estops += 1
         self._void_pending()
-        self._enter_fault(_F_ESTOP, self._rx_now)
-        self.client.on_estop(self._rx_now)
+        self._enter_fault(_F_ESTOP, self._now)
+        self.client.on_estop(self._now)
 
     def _void_pending(self) -> None:
         """A latch inside the handler: the commands and the twist received before it are void."""
@@ -266,10 +283,10 @@ class MotionController(Node):
             log.warning("%s: id clash: another node sends 0x%03x", self.name, frame_id)
             self._drv_tx.extend(TRANSITIONS[(self._state, ControllerEvent.ID_CLASH)].drivers)
         self._void_pending()      # a RESET before it in this poll must not clear the latch
-        self._enter_fault(_F_CLASH, self._rx_now)
+        self._enter_fault(_F_CLASH, self._now)
         hook = getattr(self.client, "on_id_clash", None)   # (optional: a client that wants to know whom)
         if hook is not None:
-            hook(frame_id, self._rx_now)
+            hook(frame_id, self._now)
 
     # ============================================================================================
     # transitions
@@ -322,7 +339,7 @@ class MotionController(Node):
     # ============================================================================================
     # the control tick
     def tick(self, now: float) -> None:
-        perf = time.perf_counter_ns
+        perf = self._marks
         t0 = perf()
         last = self._last_now
         dt = self.period_s if last is None else now - last
@@ -331,7 +348,7 @@ class MotionController(Node):
         elif dt > self._max_dt:
             dt = self._max_dt  # a late tick is limited as if it were MAX_DT_PERIODS long
         self._last_now = now
-        self._rx_now = now
+        self._now = now
         self.ticks += 1
         n = self.n
         lim = self.limiter
@@ -410,7 +427,8 @@ class MotionController(Node):
         for row in self.periodic:
             if now + 1e-12 >= row.next_s:
                 row.service(now)
-        self._stages.add_marks(1, (t0, t1, t2, t3, t4, t5, perf()))
+        if self._timer is not None:
+            self._stages.add_marks(1, (t0, t1, t2, t3, t4, t5, perf()))
 
     def note_overrun(self, n: int = 1) -> None:
         """Called by the scheduler after a tick that overran its next deadline."""

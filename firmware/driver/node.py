@@ -252,11 +252,6 @@ class MotorDriver(Node):
 
     # ============================================================================================
     # events: called by the wire profile inside poll() / on_frame() ("the CAN interrupt")
-    def poll(self, now: float, limit: int = 256) -> int:
-        """Drain the bus (Node.poll) with `now` as the receive time of what arrives."""
-        self._now = now
-        return Node.poll(self, now, limit)
-
     def feed_watchdog(self) -> None:
         self.watchdog.feed(self._now)
 

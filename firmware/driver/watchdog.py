@@ -12,21 +12,19 @@ class Watchdog:
     """`feed(now)` and `expired(now)` are the only two places that touch it (as ODrive's
     `watchdog_feed()` / `watchdog_check()`)."""
 
-    __slots__ = ("timeout_s", "fed_s")
+    __slots__ = ("timeout_s", "fed_s", "enabled")
 
     def __init__(self, timeout_s: float):
         self.timeout_s = math.inf
         self.fed_s = -math.inf
+        self.enabled = False   # (read every tick: an attribute that set_timeout keeps)
         self.set_timeout(timeout_s)
 
     def set_timeout(self, timeout_s: float) -> None:
         """The new timeout (s); 0 (or less) switches the watchdog off: it never expires."""
         t = float(timeout_s)
         self.timeout_s = t if t > 0.0 else math.inf
-
-    @property
-    def enabled(self) -> bool:
-        return self.timeout_s != math.inf
+        self.enabled = self.timeout_s != math.inf
 
     def feed(self, now: float) -> None:
         self.fed_s = now

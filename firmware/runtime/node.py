@@ -2,7 +2,8 @@
 
 A node is state set up once, `on_frame(msg)` (the CAN receive interrupt: decode and store, no
 work) and `tick(now)` (the main-loop body). It owns no threads; a scheduler calls `poll(now)`
-to drain its bus and then `tick(now)`, under a simulated or a real clock alike.
+to drain its bus and then `tick(now)`, under a simulated or a real clock alike. Both record
+`now` in `_now`: the handlers read it as the receive time of the frames they handle.
 """
 
 from __future__ import annotations
@@ -56,7 +57,11 @@ class Node:
         it classifies a refused frame against)."""
         self.name = name
         self.bus = bus
+        #: the bus itself when it is a lockstep bus (not a proxy of one: a proxy's own recv must
+        #: run): frames are drained as tuples (see poll), sent as payloads (see send)
+        self._lockstep = bus if isinstance(bus, LockstepBus) else None
         self.proto = proto
+        self._now = 0.0   # the time of the poll or tick in progress
         self._codec_by_id = self.proto.by_id
         self.handlers = {}
         self.raw_handlers = {}
@@ -74,34 +79,19 @@ class Node:
 
     # --- receive side ("interrupt") ---------------------------------------------------------------
     def poll(self, now: float, limit: int = 256) -> int:
-        """Drain up to `limit` pending frames from the bus into on_frame; returns how many.
+        """Drain up to `limit` pending frames from the bus into on_frame, with `now` as their
+        receive time; returns how many.
 
         On the lockstep bus itself (``recv_frames`` hands out frame tuples, see bus.lockstep) a
-        standard data frame goes straight to its handler without a can.Message; anything else,
-        and every frame of any other bus, goes through on_frame."""
+        standard data frame goes straight to its handler without a can.Message, after the checks
+        of on_frame in the same order; anything else, and every frame of any other bus, goes
+        through on_frame."""
+        self._now = now
         bus = self.bus
-        if isinstance(bus, LockstepBus):   # (not a proxy of one: a proxy's own recv must run)
-            return self._poll_frames(bus.recv_frames, limit)
-        n = 0
-        recv = bus.recv
-        while n < limit:
-            try:
-                msg = recv(0.0)
-            except (can.CanError, OSError) as exc:  # a broken interface is a counted event
-                self.rejected["bus_error"] += 1
-                log.debug("%s: recv failed: %s", self.name, exc)
-                break
-            if msg is None:
-                break
-            self.on_frame(msg)
-            n += 1
-        return n
-
-    def _poll_frames(self, recv_frames, limit: int) -> int:
-        """poll() over frame tuples (timestamp, id, data, extended, remote, dlc, is_rx): the
-        checks of on_frame, in the same order, for the common case inline."""
+        if bus is not self._lockstep:
+            return self._poll_messages(bus, limit)
         try:
-            frames = recv_frames(limit)
+            frames = bus.recv_frames(limit)
         except (can.CanError, OSError) as exc:
             self.rejected["bus_error"] += 1
             log.debug("%s: recv failed: %s", self.name, exc)
@@ -122,6 +112,23 @@ class Node:
                 self.rejected["handler_error"] += 1
                 log.exception("%s: handler for 0x%03x failed", self.name, aid)
         return len(frames)
+
+    def _poll_messages(self, bus: can.BusABC, limit: int) -> int:
+        """poll() on any bus but the lockstep bus itself: recv(0) until it has nothing."""
+        n = 0
+        recv = bus.recv
+        while n < limit:
+            try:
+                msg = recv(0.0)
+            except (can.CanError, OSError) as exc:  # a broken interface is a counted event
+                self.rejected["bus_error"] += 1
+                log.debug("%s: recv failed: %s", self.name, exc)
+                break
+            if msg is None:
+                break
+            self.on_frame(msg)
+            n += 1
+        return n
 
     def on_frame(self, msg: can.Message) -> None:
         """Classify, decode and hand the frame to its handler; bad frames are counted, never raised."""
@@ -191,7 +198,7 @@ class Node:
         frame with its own clock, which reads `now` during a tick."""
         bus = self.bus
         try:
-            if isinstance(bus, LockstepBus):
+            if bus is self._lockstep:
                 data, saturated = codec.encode_seq_checked(values)
                 if saturated:
                     self.tx_saturations += 1

@@ -232,7 +232,10 @@ class Bench:
         self.plant = Plant(cfg, seed=seed)
         n = len(cfg.wheels)
         self.drivers = [MotorDriver(cfg, i, self._node_bus(f"driver{i}"), self.plant.ports[i]) for i in range(n)]
-        self.controller = MotionController(cfg, self._node_bus("controller"))
+        # lockstep: the controller's stages untimed (wall time per stage measures no deadline in
+        # simulated time); real time: timed, as `holocart controller` is
+        self.controller = MotionController(cfg, self._node_bus("controller"),
+                                           stage_timer=time.perf_counter_ns if realtime else None)
         self.host = ScenarioHost(scenario, self._node_bus("host"), cfg.bus.protocol.command_rate_hz, cfg)
         self.tap = WireTap(self._open("tap"), cfg.bus.bitrate)
         # a rogue node of its own (its own transceiver, no filters) for `inject` events
@@ -381,13 +384,13 @@ class Bench:
                     sched.start_over()   # every task from its first slot: setup is not run time
                 try:
                     sched.run_until(self.duration_s)
+                    tel = self._telemetry()   # (the samples' derived values: part of the run's time)
                 finally:
                     wall = time.perf_counter() - t0
                     cpu = time.thread_time() - c0
         finally:
             self.shutdown()
         stats = sched.stats()
-        tel = self._telemetry()
         overruns = int(sum(s.get("overruns", 0) for s in stats["tasks"].values())) if "tasks" in stats else 0
         nodes = {"controller": self.controller.counters(),
                  **{f"driver{i}": d.counters() for i, d in enumerate(self.drivers)}}
@@ -543,9 +546,9 @@ class Bench:
 
     def _init_telemetry(self) -> None:
         # one flat tuple per sample (cheaper than a list per column, and than nested tuples for
-        # numpy); columns are cut out at the end
+        # numpy): the controller's scalars, its setpoints and measured speeds (N each), then the
+        # plant's raw_sample(); columns are cut out, and the plant's values derived, at the end
         self._rows: list[tuple] = []
-        self._wheel_rows: list[tuple] = []
         self._n = len(self.cfg.wheels)
 
     def _telemetry_task(self):
@@ -564,24 +567,28 @@ class Bench:
                 drain(now)
         return telemetry
 
+    #: the controller's scalars of a sample, in the order _sample() writes them
+    _CTL_COLUMNS = ("odom_x", "odom_y", "odom_heading", "odom_vx", "odom_vy", "odom_wz", "cmd_vx", "cmd_vy",
+                    "cmd_wz", "slip_residual", "state", "saturations", "bus_load_pct")
+
     def _sample(self, now: float) -> None:
         tap = self.tap
         tap.drain(now)
-        x, y, heading, vx, vy, wz, speeds, slip, currents = self.plant.sample()
         c = self.controller
-        ox, oy, oh = c.odom_pose
-        tvx, tvy, twz = c.odom_twist
-        cvx, cvy, cwz = c.cmd_twist
-        self._rows.append((now, x, y, heading, vx, vy, wz, ox, oy, oh, tvx, tvy, twz, cvx, cvy, cwz,
-                           c.slip_residual, c.state, c.saturation_events, tap.load_pct(now)))
-        self._wheel_rows.append(c.wheel_setpoints + c.wheel_speeds + speeds + slip + currents)
+        self._rows.append((now, *c.odom_pose, *c.odom_twist, *c.cmd_twist, c.slip_residual, c.state,
+                           c.saturation_events, tap.load_pct(now), *c.wheel_setpoints, *c.wheel_speeds,
+                           *self.plant.raw_sample()))
 
     def _telemetry(self) -> dict[str, np.ndarray]:
         """The samples as columns: a float array per scalar column, (T, N) per wheel column."""
         if not self._rows:
             return {k: np.asarray([], dtype=float) for k in self.SCALAR_COLUMNS + self.WHEEL_COLUMNS}
-        rows = np.array(self._rows, dtype=float)                # (T, scalar columns)
-        wheels = np.array(self._wheel_rows, dtype=float).reshape(len(self._wheel_rows), -1, self._n)  # (T, wheel columns, N)
-        tel = {k: np.ascontiguousarray(rows[:, j]) for j, k in enumerate(self.SCALAR_COLUMNS)}
-        tel.update({k: np.ascontiguousarray(wheels[:, j, :]) for j, k in enumerate(self.WHEEL_COLUMNS)})
-        return tel
+        rows = np.array(self._rows, dtype=float)    # (T, 1 + controller scalars + 2N + raw_sample)
+        n = self._n
+        k = 1 + len(self._CTL_COLUMNS)
+        x, y, heading, vx, vy, wz, speeds, slip, currents = self.plant.derive_samples(rows[:, k + 2 * n:])
+        cols = {"t": rows[:, 0], "true_x": x, "true_y": y, "true_heading": heading, "true_vx": vx,
+                "true_vy": vy, "true_wz": wz, **{name: rows[:, 1 + j] for j, name in enumerate(self._CTL_COLUMNS)},
+                "setpoints": rows[:, k:k + n], "measured_wheel_speeds": rows[:, k + n:k + 2 * n],
+                "true_wheel_speeds": speeds, "wheel_slip": slip, "currents": currents}
+        return {name: np.ascontiguousarray(cols[name]) for name in self.SCALAR_COLUMNS + self.WHEEL_COLUMNS}

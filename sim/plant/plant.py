@@ -344,6 +344,37 @@ class Plant:
                 c * vxw + s * vyw, -s * vxw + c * vyw, get_w(h),
                 tuple(om), slip, tuple([m.current for m in self.motors]))
 
+    def raw_sample(self) -> tuple:
+        """The state sample() derives its values from, as read, in one flat tuple: (x, y, angle,
+        world vx, vy, wz, the last substep's body twist (3), wheel speeds (N), currents (N)).
+        The bench logs this every controller tick and derives the values once, in bulk, at the
+        end (derive_samples)."""
+        h, get_v, get_w, get_a, _, _, get_p = self._io
+        pos = get_p(h)
+        vel = get_v(h)
+        return (pos.x, pos.y, get_a(h), vel.x, vel.y, get_w(h), *self._vb, *self._omega,
+                *[m.current for m in self.motors])
+
+    def derive_samples(self, raw: np.ndarray) -> tuple:
+        """Rows of raw_sample() (T, 9 + 2N) -> sample()'s values as columns: x, y, heading, vx,
+        vy, wz (T,) and wheel_speeds, slip, currents (T, N), element for element what sample()
+        gives (the same operations in the same order; cos, sin and the heading's remainder by
+        math, as sample() takes them)."""
+        n = self.n
+        ang = raw[:, 2]
+        vxw, vyw = raw[:, 3], raw[:, 4]
+        t = len(raw)
+        c = np.fromiter(map(math.cos, ang), float, t)
+        s = np.fromiter(map(math.sin, ang), float, t)
+        heading = np.fromiter((math.remainder(a, _TWO_PI) for a in ang), float, t)
+        heading[heading <= -math.pi] = math.pi
+        bvx, bvy, bw = raw[:, 6:7], raw[:, 7:8], raw[:, 8:9]
+        om = raw[:, 9:9 + n]
+        geo = np.asarray(self._geo, dtype=float)          # (N, 7): x, y, lx, ly, a, cd, sd
+        slip = geo[:, 2] * bvx + geo[:, 3] * bvy + geo[:, 4] * bw - geo[:, 5] * om
+        return (raw[:, 0], raw[:, 1], heading, c * vxw + s * vyw, -s * vxw + c * vyw, raw[:, 5],
+                om, slip, raw[:, 9 + n:9 + 2 * n])
+
     def set_encoder_fault(self, i: int, mode: str | None, level: float | None = None) -> None:
         """Encoder fault of wheel i: None | 'dead' | 'noise' (level: sigma in counts, default 3)
         | 'missed' (level: probability per count of losing it, default 0.2)."""
