@@ -136,7 +136,20 @@ def test_a_realtime_run_paces_to_the_wall_clock(tmp_path, bus):
     assert s["mode"] == "real time"
     assert 0 < s["real_time_factor"] <= 1.0 + 1e-6   # paced: never faster than the wall clock
     loop = s["loop"]                                  # every 1 ms slot from t = 0 run or skipped
-    assert loop["ticks"] > 0 and loop["ticks"] + loop["skipped"] >= 501 and s["frames"] > 0
+    assert loop["task"] == "controller" and loop["ticks"] > 0 and loop["ticks"] + loop["skipped"] >= 501
+    assert s["frames"] > 0
+
+
+def test_a_lockstep_run_reports_the_robots_slot_as_its_loop(tmp_path, capsys):
+    # lockstep runs the whole robot as one cyclic task: its 1 ms slot is the loop reported
+    text = "name: ls\nphases:\n  - {name: forward, for_s: 0.5, twist: [0.3, 0.0, 0.0]}\n"
+    assert main(["run", MECANUM, "--scenario", write(tmp_path, text), "--out", str(tmp_path / "o"), "--no-plot"]) == 0
+    loop = json.loads((tmp_path / "o" / "summary.json").read_text())["loop"]
+    assert loop["task"] == "lockstep" and loop["period_s"] == pytest.approx(1e-3)
+    assert loop["ticks"] == 501 and loop["skipped"] == 0 and loop["exec_us_mean"] > 0.0
+    assert loop["late_us_p99"] == 0.0                 # simulated time: never late
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("loop:"))
+    assert f"the robot's 1 ms slot (every node and the plant) {loop['exec_us_mean']:.1f} µs mean" in line
 
 
 @pytest.mark.slow

@@ -169,7 +169,11 @@ def summary_table(summary: dict) -> str:
     rows.append("")
     rows.append(f"bus load mean {s['bus_load_mean']:.1f} %, peak {s['bus_load_peak']:.1f} % "
                 f"({s['frames']} frames at {s['bitrate']} bit/s)")
-    rows.append(f"loop: {s['overruns']} overruns; controller tick {lat.get('exec_us_mean') or 0:.1f} µs mean, "
+    if lat.get("task") == "lockstep":   # the whole robot's slot, in simulated time
+        what = f"the robot's {1e3 * (lat.get('period_s') or 0):g} ms slot (every node and the plant)"
+    else:
+        what = "controller tick"
+    rows.append(f"loop: {s['overruns']} overruns; {what} {lat.get('exec_us_mean') or 0:.1f} µs mean, "
                 f"lateness p50 {lat.get('late_us_p50') or 0:.1f} µs, p99 {lat.get('late_us_p99') or 0:.1f} µs "
                 f"({'wall clock' if s['mode'] == 'real time' else 'simulated: always 0'}); "
                 f"real-time factor {s['real_time_factor']:.1f}×")
@@ -202,7 +206,11 @@ def build_summary(cfg, scenario, result, args_seed: int, mode: str) -> dict:
     judged = [c for c in checks if c["judged"]]
     # every expectation beyond the run: nothing was checked, so the run cannot pass
     passed = all(c["passed"] for c in judged) and (bool(judged) or not checks)
-    ctrl_stats = result.scheduler_stats.get("tasks", {}).get("controller", {})
+    # the controller's own task in real time; in lockstep the robot is one cyclic task (bench
+    # _schedule): its slot (plant, drivers, controller, host, telemetry) is what the host spends
+    tasks = result.scheduler_stats.get("tasks", {})
+    loop_task = "controller" if "controller" in tasks else "lockstep" if "lockstep" in tasks else None
+    ctrl_stats = tasks.get(loop_task, {}) if loop_task else {}
     bits_mean = 100.0 * result.bus_bits / (cfg.bus.bitrate * result.sim_s) if result.sim_s > 0 else 0.0
     rejected = sum(sum(n["rejected"].values()) for n in result.nodes.values())
     return {
@@ -219,8 +227,10 @@ def build_summary(cfg, scenario, result, args_seed: int, mode: str) -> dict:
         "bus_load_peak": result.bus_load_peak_pct,
         "overruns": result.overruns,
         "realtime_policy": result.realtime_policy,
-        "loop": {k: ctrl_stats.get(k) for k in ("ticks", "overruns", "skipped", "late_us_p50", "late_us_p99",
-                                                 "late_us_p999", "late_us_max", "exec_us_mean", "exec_us_max")},
+        "loop": {"task": loop_task,
+                 **{k: ctrl_stats.get(k) for k in ("period_s", "ticks", "overruns", "skipped", "late_us_p50",
+                                                   "late_us_p99", "late_us_p999", "late_us_max", "exec_us_mean",
+                                                   "exec_us_max")}},
         "final_state": state_names.get(int(tel["state"][-1]), "?") if len(tel["t"]) else "?",
         "rejected_frames": rejected,
         "nodes": result.nodes,
