@@ -41,3 +41,41 @@ def test_the_floor_refuses_rates_that_do_not_share_its_grid():
     cfg = load_robot(CONFIGS / "mecanum4.yaml", ["drivers.loop_rate_hz=300"])
     with pytest.raises(ValueError, match="divide"):
         run_floor(cfg, 0.1)
+
+
+def test_perf_warms_bench_and_floor_up_and_alternates_who_goes_first(monkeypatch):
+    """The first run of a process is slow (first calls, cold caches): perf runs both once, short,
+    before it measures, and alternates their order, so no verdict rests on a cold run."""
+    from types import SimpleNamespace
+
+    import holocart.sim.bench.bench as bench_module
+    import holocart.sim.perf.floor as floor_module
+    from holocart.sim.cli import perf
+
+    calls: list[tuple[str, float]] = []
+
+    def cost(kind: str) -> float:   # CPU seconds per simulated second: the first call is cold
+        return 1.0 if [k for k, _ in calls].count(kind) == 1 else {"floor": 0.05, "bench": 0.08}[kind]
+
+    def fake_floor(cfg, seconds):
+        calls.append(("floor", seconds))
+        c = cost("floor") * seconds
+        return {"cpu_s": c, "real_time_factor": seconds / c, "frames": 7}
+
+    class FakeBench:
+        def __init__(self, cfg, scenario, duration_s, **kw):
+            self.kind = "virtual" if kw.get("sim_interface") == "virtual" else "bench"
+            self.seconds = duration_s
+
+        def run(self):
+            calls.append((self.kind, self.seconds))
+            c = cost(self.kind) * self.seconds if self.kind == "bench" else self.seconds
+            return SimpleNamespace(cpu_s=c, real_time_factor=self.seconds / c, wire=[0] * 7)
+
+    monkeypatch.setattr(floor_module, "run_floor", fake_floor)
+    monkeypatch.setattr(bench_module, "Bench", FakeBench)
+    out = perf.lockstep(None, 1.0, 2)
+    assert calls[:2] == [("floor", perf.WARMUP_S), ("bench", perf.WARMUP_S)]
+    assert [k for k, _ in calls[2:]] == ["floor", "bench", "bench", "floor", "virtual", "virtual"]
+    assert out["floor"]["cpu_us_per_ms"] == pytest.approx(50.0) and out["lockstep"]["cpu_us_per_ms"] == pytest.approx(80.0)
+    assert out["floor_ratio_cpu"] == pytest.approx(1.6) and out["floor_ratio"] == pytest.approx(1.6)

@@ -2,7 +2,8 @@
 
 - lockstep: the mecanum4 demo at 1 kHz with every frame through the bus, on the lockstep bus,
   beside the floor (sim.perf.floor: the same robot's work, frames and bus written as the plainest
-  loop CPython allows) in interleaved pairs, their ratio on wall time (median of the pairs) and
+  loop CPython allows), both warmed up first, in interleaved pairs (each pair in the other order
+  than the one before), their ratio on wall time (median of the pairs) and
   on this thread's CPU time (best run against best run; the goal is judged on it: other work on a
   shared machine inflates it least);
   then on python-can's `virtual` bus;
@@ -73,10 +74,27 @@ def _cpu_name() -> str:
     return platform.processor() or "unknown"
 
 
+#: simulated seconds of the unmeasured runs of bench and floor before a measurement: the first
+#: second or so of a process's first runs pays for first calls, cold caches and fresh memory (the
+#: floor measured 83, 69, then 61 µs per simulated ms), which would make whichever runs first look
+#: slow, and a single pair's ratio meaningless
+WARMUP_S = 1.0
+
+
+def _warm_up(cfg) -> None:
+    from holocart.sim.bench.bench import Bench
+    from holocart.sim.bench.scenario import demo
+    from holocart.sim.perf.floor import run_floor
+
+    run_floor(cfg, WARMUP_S)
+    Bench(cfg, demo(), duration_s=WARMUP_S).run()
+
+
 def lockstep(cfg, seconds: float, repeat: int) -> dict:
     """The bench's lockstep run beside the floor (sim.perf.floor: the same robot's work as one
-    plain loop), in interleaved pairs so both see the same machine; then the bench on python-can's
-    `virtual` bus. The ratio floor / bench is the median of the pairs' ratios."""
+    plain loop), after a warm-up of both, in interleaved pairs so both see the same machine (each
+    pair in the other order than the one before); then the bench on python-can's `virtual` bus.
+    The ratio floor / bench is the median of the pairs' ratios."""
     from holocart.sim.bench.bench import Bench
     from holocart.sim.bench.scenario import demo
     from holocart.sim.perf.floor import run_floor
@@ -84,15 +102,23 @@ def lockstep(cfg, seconds: float, repeat: int) -> dict:
     runs: dict[str, list[float]] = {"lockstep": [], "floor": [], "virtual": []}
     cpu: dict[str, list[float]] = {"lockstep": [], "floor": []}   # CPU µs of this thread per simulated ms
     frames: dict[str, int] = {}
-    for _ in range(repeat):
+
+    def floor() -> None:
         f = run_floor(cfg, seconds)
         cpu["floor"].append(f["cpu_s"] * 1e3 / seconds)
         runs["floor"].append(f["real_time_factor"])
         frames["floor"] = f["frames"]
+
+    def bench() -> None:
         r = Bench(cfg, demo(), duration_s=seconds).run()
         cpu["lockstep"].append(r.cpu_s * 1e3 / seconds)
         runs["lockstep"].append(r.real_time_factor)
         frames["lockstep"] = len(r.wire)
+
+    _warm_up(cfg)
+    for i in range(repeat):
+        for run in ((floor, bench) if i % 2 == 0 else (bench, floor)):
+            run()
     for _ in range(repeat):
         r = Bench(cfg, demo(), duration_s=seconds, sim_interface="virtual").run()
         runs["virtual"].append(r.real_time_factor)
@@ -126,6 +152,7 @@ def scaling(seconds: float) -> list[dict]:
     from holocart.sim.perf.floor import run_floor
 
     rows = []
+    _warm_up(load_robot(CONFIG))
     for robot in SCALE_ROBOTS:
         for hz in SCALE_RATES_HZ:
             cfg = load_robot(CONFIG.with_name(f"{robot}.yaml"),
