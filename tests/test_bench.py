@@ -234,3 +234,30 @@ def test_the_last_telemetry_sample_is_the_plant_at_the_end_of_the_run(cfg):
         [x, y, heading, vx, vy, wz]
     assert list(tel["true_wheel_speeds"][-1]) == list(speeds) and list(tel["wheel_slip"][-1]) == list(slip)
     assert list(tel["currents"][-1]) == list(currents) and vx > 0.2
+
+
+@pytest.mark.parametrize("telemetry_hz", [None, 250.0], ids=["every-tick", "every-4th-tick"])
+def test_the_bus_load_column_is_the_window_of_the_frames_on_the_wire(cfg, telemetry_hz):
+    """Worked out again from the frame log: each frame is booked at the first controller tick at
+    or after its end of transmission, and a sample's load is the bits booked in (t - 0.1 s, t]."""
+    import bisect
+
+    import numpy as np
+
+    from holocart.bus.bits import frame_bits
+    from holocart.sim.bench.bench import LOAD_WINDOW_S
+
+    r = Bench(cfg, SHORT, telemetry_hz=telemetry_hz).run()
+    ticks = [k * 1_000_000 / 1e9 for k in range(401)]        # the scheduler's instants (ns / 1e9)
+    booked = [0] * len(ticks)
+    for end, aid, data, ext, rtr, dlc, _ in r.wire:
+        booked[bisect.bisect_left(ticks, end)] += frame_bits(aid, data, ext, rtr, dlc)
+    want = []
+    for t in r.telemetry["t"]:
+        k = ticks.index(t)
+        first = bisect.bisect_right(ticks, t - LOAD_WINDOW_S)   # ticks after t - window
+        want.append(100.0 * sum(booked[first:k + 1]) / (cfg.bus.bitrate * LOAD_WINDOW_S))
+    got = r.telemetry["bus_load_pct"]
+    assert len(got) == (401 if telemetry_hz is None else 101) and np.array_equal(got, want)
+    assert r.bus_load_peak_pct == max(w for w, t in zip(want, r.telemetry["t"]) if t >= LOAD_WINDOW_S - 1e-9) > 20.0
+    assert r.bus_bits == sum(booked)

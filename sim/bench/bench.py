@@ -75,33 +75,33 @@ class WireTap:
     whoever asks for `RunResult.frames`) and queues nothing for it, and the bits come from the
     channel's exact statistics. On any other bus (virtual, socketcan: real time, `sim_interface`)
     it receives frames like a node and works out each frame's length itself. Either way
-    `drain(now)` books the frames that ended by `now` at `now`: the same log and load figures.
+    `drain(now)` books the frames that ended by `now` at `now` (the bits booked so far, kept per
+    drain), and `loads(times)` works out, once, at the end, the load over the LOAD_WINDOW_S before
+    each of those drain times (the frames booked at drains in (t - window, t]) and the peak: the
+    same log and load figures.
     """
 
     def __init__(self, bus: can.BusABC, bitrate: int):
         self.bus = bus
         self.bitrate = bitrate
         self.frames: list = []   # frame tuples (lockstep) or can.Messages (any other bus)
-        self.bits_total = 0
-        self._window: list[tuple[float, int]] = []   # (drain time, bits booked then)
-        self._wstart = 0
-        self._wbits = 0
+        self.bits_total = 0      # bits booked so far
+        self._booked: list[tuple[float, int]] = []   # (drain time, bits_total then), every drain
         self.peak_pct = 0.0
         self._monitored = isinstance(bus, LockstepBus)
         if isinstance(bus, LockstepBus):
             bus.set_monitor(self.frames.append)
-            self._stats_bits = bus.stats.bits   # the channel's bit count at the last drain
+            self._stats_base = bus.stats.bits   # the channel's bit count when booking started
 
     def restart(self) -> None:
         """The channel's statistics started over (a reset before the run): count from there."""
         if isinstance(self.bus, LockstepBus):
-            self._stats_bits = self.bus.stats.bits
+            self._stats_base = self.bus.stats.bits
 
-    def drain(self, now: float) -> None:
-        if isinstance(self.bus, LockstepBus):
-            bits = self.bus.stats.bits  # (runs the wire up to `now`: frames that ended by now)
-            b = bits - self._stats_bits
-            self._stats_bits = bits
+    def drain(self, now: float) -> int:
+        """Book the frames that ended by `now`; returns the bits booked so far."""
+        if self._monitored:
+            total = self.bus.stats.bits - self._stats_base  # (runs the wire up to now: frames that ended)
         else:
             b = 0
             recv = self.bus.recv
@@ -113,25 +113,24 @@ class WireTap:
                 frames.append(msg)
                 b += frame_bits(msg.arbitration_id, bytes(msg.data), msg.is_extended_id,
                                 msg.is_remote_frame, msg.dlc)
-        window = self._window
-        if b:  # one window entry per drain: its frames enter and leave the window together
-            self.bits_total += b
-            window.append((now, b))
-            self._wbits += b
-        start = self._wstart
-        while start < len(window) and window[start][0] <= now - LOAD_WINDOW_S:
-            self._wbits -= window[start][1]
-            start += 1
-        if start > 4096:
-            del window[:start]
-            start = 0
-        self._wstart = start
+            total = self.bits_total + b
+        self.bits_total = total
+        self._booked.append((now, total))
+        return total
 
-    def load_pct(self, now: float) -> float:
-        """Load over the last LOAD_WINDOW_S (reads low until the first window has filled)."""
-        pct = 100.0 * self._wbits / (self.bitrate * LOAD_WINDOW_S)
-        if now >= LOAD_WINDOW_S - 1e-9:
-            self.peak_pct = max(self.peak_pct, pct)
+    def loads(self, times: np.ndarray, booked: np.ndarray) -> np.ndarray:
+        """The load (%) over the LOAD_WINDOW_S before each drain time in `times`, whose bits
+        booked were `booked` (drain()'s returns); sets `peak_pct`, the highest of those at or
+        after the first full window (before it the load reads low)."""
+        if not self._booked:
+            return np.zeros(len(times))
+        at = np.array(self._booked, dtype=float)
+        # the bits booked by the last drain at or before t - window (none yet: 0)
+        j = np.searchsorted(at[:, 0], times - LOAD_WINDOW_S, side="right") - 1
+        before = np.where(j >= 0, at[np.maximum(j, 0), 1], 0.0)
+        pct = 100.0 * (booked - before) / (self.bitrate * LOAD_WINDOW_S)
+        full = pct[times >= LOAD_WINDOW_S - 1e-9]
+        self.peak_pct = float(full.max()) if len(full) else 0.0
         return pct
 
 
@@ -568,15 +567,15 @@ class Bench:
         return telemetry
 
     #: the controller's scalars of a sample, in the order _sample() writes them
+    #: (bus_load_pct is the tap's bits booked by the sample, turned into the load at the end)
     _CTL_COLUMNS = ("odom_x", "odom_y", "odom_heading", "odom_vx", "odom_vy", "odom_wz", "cmd_vx", "cmd_vy",
                     "cmd_wz", "slip_residual", "state", "saturations", "bus_load_pct")
 
     def _sample(self, now: float) -> None:
-        tap = self.tap
-        tap.drain(now)
+        booked = self.tap.drain(now)
         c = self.controller
         self._rows.append((now, *c.odom_pose, *c.odom_twist, *c.cmd_twist, c.slip_residual, c.state,
-                           c.saturation_events, tap.load_pct(now), *c.wheel_setpoints, *c.wheel_speeds,
+                           c.saturation_events, booked, *c.wheel_setpoints, *c.wheel_speeds,
                            *self.plant.raw_sample()))
 
     def _telemetry(self) -> dict[str, np.ndarray]:
@@ -589,6 +588,7 @@ class Bench:
         x, y, heading, vx, vy, wz, speeds, slip, currents = self.plant.derive_samples(rows[:, k + 2 * n:])
         cols = {"t": rows[:, 0], "true_x": x, "true_y": y, "true_heading": heading, "true_vx": vx,
                 "true_vy": vy, "true_wz": wz, **{name: rows[:, 1 + j] for j, name in enumerate(self._CTL_COLUMNS)},
+                "bus_load_pct": self.tap.loads(rows[:, 0], rows[:, self._CTL_COLUMNS.index("bus_load_pct") + 1]),
                 "setpoints": rows[:, k:k + n], "measured_wheel_speeds": rows[:, k + n:k + 2 * n],
                 "true_wheel_speeds": speeds, "wheel_slip": slip, "currents": currents}
         return {name: np.ascontiguousarray(cols[name]) for name in self.SCALAR_COLUMNS + self.WHEEL_COLUMNS}
