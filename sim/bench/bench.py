@@ -88,7 +88,7 @@ class WireTap:
         self.bits_total = 0      # bits booked so far
         self._booked: list[tuple[float, int]] = []   # (drain time, bits_total then), every drain
         self.peak_pct = 0.0
-        self._monitored = isinstance(bus, LockstepBus)
+        self._lockstep = bus if isinstance(bus, LockstepBus) else None
         if isinstance(bus, LockstepBus):
             bus.set_monitor(self.frames.append)
             self._stats_base = bus.stats.bits   # the channel's bit count when booking started
@@ -100,8 +100,9 @@ class WireTap:
 
     def drain(self, now: float) -> int:
         """Book the frames that ended by `now`; returns the bits booked so far."""
-        if self._monitored:
-            total = self.bus.stats.bits - self._stats_base  # (runs the wire up to now: frames that ended)
+        ls = self._lockstep
+        if ls is not None:
+            total = ls.stats.bits - self._stats_base  # (runs the wire up to now: frames that ended)
         else:
             b = 0
             recv = self.bus.recv
