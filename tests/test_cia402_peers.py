@@ -123,7 +123,9 @@ def test_basenode402_brings_the_drive_to_operation_enabled_and_the_target_veloci
             node.rpdo_pointers[0x60FF].pdo_parent.transmit()
             wait_for(lambda: abs(node.tpdo_values.get(0x606C, 0) - target) <= 0.02 * target
                      and node.statusword & 0x0400, "0x606C at the target with statusword bit 10")
-            assert abs(d.drv.speed_rad_s - 8.0) < 0.2
+            # the drive's own estimate at the wheel's 8 rad/s: the units 0x606C and 0x60FF are in (a
+            # wait, not one reading: a host stall is up to a 5 ms step of the drive, a blip of speed)
+            wait_for(lambda: abs(d.drv.speed_rad_s - 8.0) < 0.2, "the wheel at 8 rad/s")
         finally:
             net.sync.stop()
             net.disconnect()
@@ -305,7 +307,9 @@ def test_basenode402_enables_an_emulated_drive_built_from_a_vendor_style_eds(cha
             rp2.transmit()
             wait_for(lambda: abs(node.tpdo_values.get(0x606C, 0) - target) <= 0.02 * target
                      and node.statusword & 0x0400, "0x606C at the target (TPDO2's event timer)")
-            assert abs(d.drv.speed_rad_s - 8.0) < 0.2
+            # the drive's own estimate at the wheel's 8 rad/s: the units 0x606C and 0x60FF are in (a
+            # wait, not one reading: a host stall is up to a 5 ms step of the drive, a blip of speed)
+            wait_for(lambda: abs(d.drv.speed_rad_s - 8.0) < 0.2, "the wheel at 8 rad/s")
         finally:
             net.sync.stop()
             net.disconnect()
