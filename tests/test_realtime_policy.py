@@ -1,4 +1,5 @@
-"""The host's real-time policy: SCHED_FIFO, CPU affinity, locked memory, frozen GC; applied, reported, undone."""
+"""The host's real-time policy: SCHED_FIFO, CPU affinity, locked memory, the CPU idle latency, frozen GC;
+applied, reported, undone."""
 
 from __future__ import annotations
 
@@ -91,6 +92,51 @@ def test_sched_fifo_when_permitted_and_a_warning_when_not(monkeypatch):
 
 
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
+def _open_on(path: Path) -> int:
+    """How many of this process's file descriptors are open on `path`."""
+    fds = Path("/proc/self/fd")
+    return sum(1 for fd in fds.iterdir() if os.path.realpath(fd) == str(path.resolve()))
+
+
+def test_the_cpu_idle_latency_is_requested_for_the_run_and_released_after(monkeypatch, tmp_path):
+    import struct
+
+    from holocart.firmware.runtime import realtime
+
+    device = tmp_path / "cpu_dma_latency"      # stands in for /dev/cpu_dma_latency (root's)
+    device.write_bytes(b"")
+    monkeypatch.setattr(realtime, "CPU_LATENCY_DEVICE", device)
+    with policy(RealtimeOptions(cpu_latency_us=0)) as got:
+        assert got.cpu_latency_us == 0 and not got.warnings
+        assert device.read_bytes() == struct.pack("i", 0)            # the request: 0 us, 32-bit
+        assert _open_on(device) == 1                                  # held while the run lasts
+        assert "CPU idle latency <= 0 us (idle polls)" in got.describe()
+        assert got.as_dict()["cpu_latency_us"] == 0
+    assert _open_on(device) == 0                                      # closed: the request is gone
+    with policy(RealtimeOptions()) as got:                            # not asked: not touched
+        assert got.cpu_latency_us is None and _open_on(device) == 0
+
+
+def test_an_idle_latency_that_cannot_be_held_is_one_warning_and_the_run_goes_on(monkeypatch, tmp_path):
+    from holocart.firmware.runtime import realtime
+
+    monkeypatch.setattr(realtime, "CPU_LATENCY_DEVICE", tmp_path / "missing")
+    with policy(RealtimeOptions(cpu_latency_us=20)) as got:
+        assert got.cpu_latency_us is None and len(got.warnings) == 1
+        assert "could not hold the CPU idle latency at 20 us" in got.warnings[0] and "missing" in got.warnings[0]
+    with pytest.raises(ValueError, match="CPU idle latency"):
+        RealtimeOptions(cpu_latency_us=-1)
+
+
+@pytest.mark.parametrize("value, message", [("abc", "expected 'off' or microseconds"), ("-3", "0..2000000000")])
+def test_a_bad_idle_latency_is_one_line_and_exit_2(value, message, capsys):
+    with pytest.raises(SystemExit) as exit_:      # (argparse's refusal, before anything runs)
+        main(["run", MECANUM, "--realtime", "--cpu-latency-us", value])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--cpu-latency-us" in err[0] and message in err[0]
+
+
 def test_memory_is_locked_when_permitted_and_unlocked_after():
     with policy(RealtimeOptions(lock_memory=True)) as got:
         if got.memory_locked:
@@ -226,16 +272,19 @@ def test_the_whole_robot_in_one_process_defaults_to_the_measured_best_policy(com
     a = build_parser().parse_args(argv)
     opts, spin = rt_args.options(a), rt_args.spin_s(a)
     last = max(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") and len(os.sched_getaffinity(0)) > 1 else None
-    if robot:   # run --realtime and perf: SCHED_FIFO 50, the last CPU, memory locked, a 100 us spin
-        assert (opts.priority, opts.lock_memory, opts.poll) == (50, True, False)
+    if robot:   # run --realtime and perf: SCHED_FIFO 50, the last CPU, memory locked, idle polls, a 100 us spin
+        assert (opts.priority, opts.lock_memory, opts.poll, opts.cpu_latency_us) == (50, True, False, 0)
         assert opts.cpus == ((last,) if last is not None else ())
         assert spin == pytest.approx(100e-6)
-    else:       # a node process keeps the normal scheduler and the clock's default spin
-        assert (opts.priority, opts.lock_memory, opts.cpus) == (0, False, ())
+    else:       # a node process keeps the normal scheduler, the machine's idle states and the default spin
+        assert (opts.priority, opts.lock_memory, opts.cpus, opts.cpu_latency_us) == (0, False, (), None)
         assert spin is None
-    given = build_parser().parse_args([*argv, "--rt-priority", "0", "--cpu", "0", "--no-lock-memory", "--poll"])
+    given = build_parser().parse_args([*argv, "--rt-priority", "0", "--cpu", "0", "--no-lock-memory", "--poll",
+                                       "--cpu-latency-us", "off"])
     opts = rt_args.options(given)
     assert (opts.priority, opts.cpus, opts.lock_memory, rt_args.spin_s(given)) == (0, (0,), False, math.inf)
+    assert opts.cpu_latency_us is None
+    assert rt_args.options(build_parser().parse_args([*argv, "--cpu-latency-us", "15"])).cpu_latency_us == 15
 
 
 def test_real_time_runs_the_robot_on_the_lockstep_bus_unless_told_otherwise():

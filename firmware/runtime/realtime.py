@@ -10,6 +10,14 @@ usual remedies for the length of a run and undoes them afterwards:
   warm caches instead of migrating.
 - Locked memory (`mlockall`, cyclictest `-m`, ros2_control `lock_memory`): no page fault waits
   for the disk.
+- A CPU idle-latency request (a PM QoS request on /dev/cpu_dma_latency, held open for the run:
+  what cyclictest asks for by default and tuned's real-time profiles set): no CPU enters an idle
+  state slower to leave than `cpu_latency_us`; at 0 the idle loop polls instead of halting. A loop
+  that sleeps to its next deadline then wakes on time with warm caches; on a virtual machine a
+  halted vCPU goes back to the hypervisor and comes back late and cold (measured in the README:
+  the same robot's work took twice as long after a sleep). The request holds for the whole
+  machine while it is open (idle CPUs spin), so only the whole-robot commands make it by default.
+  The device is root's.
 - Python's cyclic garbage collector kept off the deadline: `gc.freeze()` after setup moves every
   object made so far (configs, DBC, libraries) out of the collector's reach, so a collection only
   walks what the loop made since (a frozen object is still freed when its last reference goes).
@@ -35,12 +43,17 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
 __all__ = ["RealtimeOptions", "Applied", "policy", "parse_cpus"]
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
+#: the PM QoS device of the CPUs' idle latency: write a 32-bit µs value, keep it open
+CPU_LATENCY_DEVICE = Path("/dev/cpu_dma_latency")
+#: the largest request the kernel takes (PM_QOS_DEFAULT_VALUE, 2000 s: no constraint)
+MAX_CPU_LATENCY_US = 2_000_000_000
 
 
 @dataclass(frozen=True)
@@ -53,10 +66,13 @@ class RealtimeOptions:
     freeze_gc: bool = True          # gc.freeze() after setup
     collect: bool = True            # False: no cyclic collection until the end of the run
     poll: bool = False              # the loop busy-waits instead of sleeping (for a warning only)
+    cpu_latency_us: int | None = None   # hold the CPUs' idle latency at most this (0: idle polls)
 
     def __post_init__(self):
         if not 0 <= self.priority <= 99:
             raise ValueError(f"real-time priority must be 0 (off) or 1..99, got {self.priority}")
+        if self.cpu_latency_us is not None and not 0 <= self.cpu_latency_us <= MAX_CPU_LATENCY_US:
+            raise ValueError(f"CPU idle latency must be 0..{MAX_CPU_LATENCY_US} us, got {self.cpu_latency_us}")
         if any(c < 0 for c in self.cpus):
             raise ValueError(f"CPU numbers must be >= 0, got {list(self.cpus)}")
 
@@ -72,6 +88,7 @@ class Applied:
     gc_frozen: bool = False
     gc_off: bool = False
     polling: bool = False
+    cpu_latency_us: int | None = None   # the idle-latency request held, if any
     warnings: list[str] = field(default_factory=list)
 
     def describe(self) -> str:
@@ -79,6 +96,9 @@ class Applied:
                  "polling" if self.polling else "sleep and spin",
                  f"CPU {','.join(map(str, self.cpus))}" if self.cpus else "any CPU"]
         parts.append("memory locked" if self.memory_locked else "memory not locked")
+        if self.cpu_latency_us is not None:
+            parts.append(f"CPU idle latency <= {self.cpu_latency_us} us"
+                         + (" (idle polls)" if self.cpu_latency_us == 0 else ""))
         parts.append("GC frozen" if self.gc_frozen else "GC as usual")
         if self.gc_off:
             parts.append("no collections during the run")
@@ -86,8 +106,9 @@ class Applied:
 
     def as_dict(self) -> dict:
         return {"scheduler": self.scheduler, "priority": self.priority, "cpus": list(self.cpus),
-                "memory_locked": self.memory_locked, "gc_frozen": self.gc_frozen, "gc_off": self.gc_off,
-                "polling": self.polling, "warnings": list(self.warnings)}
+                "memory_locked": self.memory_locked, "cpu_latency_us": self.cpu_latency_us,
+                "gc_frozen": self.gc_frozen, "gc_off": self.gc_off, "polling": self.polling,
+                "warnings": list(self.warnings)}
 
 
 def parse_cpus(text: str) -> tuple[int, ...]:
@@ -131,6 +152,21 @@ def _mlockall() -> str | None:
     if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
         return os.strerror(ctypes.get_errno())
     return None
+
+
+def _hold_cpu_latency(us: int) -> tuple[int | None, str | None]:
+    """Open the PM QoS device and request `us`; (the descriptor to keep open, None) or (None, why
+    not). The request lasts until the descriptor is closed."""
+    try:
+        fd = os.open(CPU_LATENCY_DEVICE, os.O_WRONLY)
+    except OSError as exc:
+        return None, exc.strerror or str(exc)
+    try:
+        os.write(fd, struct.pack("i", us))
+    except OSError as exc:
+        os.close(fd)
+        return None, exc.strerror or str(exc)
+    return fd, None
 
 
 def _munlockall() -> None:
@@ -192,6 +228,14 @@ def policy(opts: RealtimeOptions):
                 applied.memory_locked = True
             else:
                 applied.warnings.append(f"could not lock memory ({why}); pages may be swapped out")
+        if opts.cpu_latency_us is not None:
+            fd, why = _hold_cpu_latency(opts.cpu_latency_us)
+            if fd is not None:
+                restore.append(lambda: os.close(fd))
+                applied.cpu_latency_us = opts.cpu_latency_us
+            else:
+                applied.warnings.append(f"could not hold the CPU idle latency at {opts.cpu_latency_us} us "
+                                        f"({CPU_LATENCY_DEVICE}: {why}); idle CPUs may sleep deeply")
         if opts.freeze_gc:
             gc.collect()
             gc.freeze()

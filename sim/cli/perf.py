@@ -56,6 +56,7 @@ def add_arguments(p) -> None:
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     rt_args.add_arguments(p, priority_default=rt_args.ROBOT_PRIORITY, lock_default=True, stall_option=False,
                           spin_default_us=rt_args.ROBOT_SPIN_US, last_cpu_default=True,
+                          cpu_latency_default_us=rt_args.ROBOT_CPU_LATENCY_US,
                           cpu_help=" (default: the last CPU this process may use)")
 
 

@@ -7,23 +7,40 @@ import math
 import os
 
 from holocart.firmware.errors import UsageError
-from holocart.firmware.runtime.realtime import RealtimeOptions, parse_cpus
+from holocart.firmware.runtime.realtime import MAX_CPU_LATENCY_US, RealtimeOptions, parse_cpus
 
 #: The whole robot in one process (`run --realtime`, `perf`): the host policy measured best for it
 #: on a shared 2-CPU VM (README, Performance): SCHED_FIFO 50 where granted, the last CPU, memory
-#: locked, sleeping until 100 us before each deadline. It stays at the machine's own floor whatever
-#: else runs, within a third of a core (polling met every deadline on a quiet VM with a whole core,
-#: and missed a third of them beside another job; 200 us of spin cost 3-6 % more of a core).
+#: locked, the CPUs' idle latency held at 0 (the idle loop polls: a sleeping vCPU no longer goes
+#: back to the hypervisor, and wakes on time with warm caches), sleeping until 100 us before each
+#: deadline. It stays at the machine's own floor whatever else runs, within a third of a core
+#: (polling met every deadline on a quiet VM with a whole core, and missed a third of them beside
+#: another job; the idle-latency request took p99 from 100-500 us to 3-45 us and the robot's
+#: share of a core from 39-48 % to 29-35 %).
 ROBOT_PRIORITY = 50
 ROBOT_SPIN_US = 100.0
+ROBOT_CPU_LATENCY_US = 0
+
+
+def _latency(text: str) -> int | None:
+    """--cpu-latency-us: 'off' or a whole number of microseconds >= 0."""
+    if text.strip().lower() == "off":
+        return None
+    try:
+        us = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'off' or microseconds >= 0, got {text!r}") from None
+    if not 0 <= us <= MAX_CPU_LATENCY_US:
+        raise argparse.ArgumentTypeError(f"expected 'off' or 0..{MAX_CPU_LATENCY_US} microseconds, got {us}")
+    return us
 
 
 def add_arguments(p, *, priority_default: int = 0, lock_default: bool = False, poll_default: bool = False,
                   cpu_help: str = "", stall_option: bool = True, spin_default_us: float | None = None,
-                  last_cpu_default: bool = False) -> None:
+                  last_cpu_default: bool = False, cpu_latency_default_us: int | None = None) -> None:
     """The real-time host options; the defaults given are the command's policy (spin_default_us
     None: the clock's DEFAULT_SPIN_S; last_cpu_default: pin to the last CPU this process may use
-    unless --cpu says otherwise)."""
+    unless --cpu says otherwise; cpu_latency_default_us None: no idle-latency request)."""
     p.set_defaults(rt_spin_default_us=spin_default_us, rt_last_cpu=last_cpu_default)
     g = p.add_argument_group("real-time host options (Linux)")
     spin = "the measured setting" if spin_default_us is None else f"{spin_default_us:g}"
@@ -39,6 +56,11 @@ def add_arguments(p, *, priority_default: int = 0, lock_default: bool = False, p
     g.add_argument("--cpu", metavar="LIST", help="pin the process to these CPUs, e.g. 1 or 2-3" + cpu_help)
     g.add_argument("--lock-memory", action=argparse.BooleanOptionalAction, default=lock_default,
                    help="mlockall: never page the process out")
+    latency = "off" if cpu_latency_default_us is None else f"{cpu_latency_default_us}"
+    g.add_argument("--cpu-latency-us", type=_latency, default=cpu_latency_default_us, metavar="N|off",
+                   help="hold the CPUs' idle latency at most N us for the run (/dev/cpu_dma_latency, as "
+                        "cyclictest does; 0: idle CPUs poll instead of halting, so a sleeping loop wakes "
+                        f"on time; the whole machine's, root only; default {latency})")
     if not stall_option:
         return
     g.add_argument("--max-gap-ms", type=float, metavar="MS",
@@ -73,7 +95,8 @@ def options(args, *, collect: bool = True) -> RealtimeOptions:
         if len(allowed) > 1:     # (one CPU: nothing to choose)
             cpus = (allowed[-1],)
     return RealtimeOptions(priority=args.rt_priority, cpus=cpus, lock_memory=args.lock_memory,
-                           collect=collect, poll=spin_s(args) == math.inf)
+                           collect=collect, poll=spin_s(args) == math.inf,
+                           cpu_latency_us=getattr(args, "cpu_latency_us", None))
 
 
 def max_gap_s(args, default: float | None) -> float | None:

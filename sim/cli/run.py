@@ -59,6 +59,7 @@ def add_arguments(p) -> None:
                         "(default: every controller tick); the bus log does not change")
     rt_args.add_arguments(p, priority_default=rt_args.ROBOT_PRIORITY, lock_default=True,
                           spin_default_us=rt_args.ROBOT_SPIN_US, last_cpu_default=True,
+                          cpu_latency_default_us=rt_args.ROBOT_CPU_LATENCY_US,
                           cpu_help=" (default with --realtime: the last CPU this process may use)")
 
 
