@@ -16,7 +16,7 @@ from holocart.firmware.runtime.realtime import MAX_CPU_LATENCY_US, RealtimeOptio
 #: deadline. It stays at the machine's own floor whatever else runs, within a third of a core
 #: (polling met every deadline on a quiet VM with a whole core, and missed a third of them beside
 #: another job; the idle-latency request took p99 from 100-500 us to 3-45 us and the robot's
-#: share of a core from 39-48 % to 29-35 %).
+#: share of a core from 39-48 % to 25-35 %).
 ROBOT_PRIORITY = 50
 ROBOT_SPIN_US = 100.0
 ROBOT_CPU_LATENCY_US = 0
