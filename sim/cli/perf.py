@@ -19,8 +19,9 @@
   with an empty task (what cyclictest measures), so a figure can be read against what this
   machine allows at all. All three under the same host policy (firmware.realtime, the same
   options as the node commands): by default `run --realtime`'s, SCHED_FIFO 50 where granted on
-  the last CPU with memory locked, sleeping to 100 us before each deadline and spinning the rest
-  (measured in the README against polling and the normal scheduler).
+  the last CPU with memory locked and the CPUs' idle latency held at 0, sleeping to 100 us before
+  each deadline and spinning the rest (measured in the README against polling, the normal
+  scheduler and the idle states as they are).
   A shared or virtual machine stalls in bursts, so the three run in --rt-rounds interleaved
   rounds; each figure is the median round, and every round's misses are listed.
 Goals: lockstep within 1.3x of the floor (and >= 20x real time); real time <= 0.1 % missed
