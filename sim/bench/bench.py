@@ -567,9 +567,9 @@ class Bench:
                 drain(now)
         return telemetry
 
-    #: the controller's scalars of a sample, in the order _sample() writes them
-    #: (bus_load_pct is the tap's bits booked by the sample, turned into the load at the end)
-    _CTL_COLUMNS = ("odom_x", "odom_y", "odom_heading", "odom_vx", "odom_vy", "odom_wz", "cmd_vx", "cmd_vy",
+    #: a sample's scalars after t, in the order _sample() writes them (bus_load_pct holds the tap's
+    #: bits booked by then until the end, when they become the load)
+    _ROW_SCALARS = ("odom_x", "odom_y", "odom_heading", "odom_vx", "odom_vy", "odom_wz", "cmd_vx", "cmd_vy",
                     "cmd_wz", "slip_residual", "state", "saturations", "bus_load_pct")
 
     def _sample(self, now: float) -> None:
@@ -585,11 +585,12 @@ class Bench:
             return {k: np.asarray([], dtype=float) for k in self.SCALAR_COLUMNS + self.WHEEL_COLUMNS}
         rows = np.array(self._rows, dtype=float)    # (T, 1 + controller scalars + 2N + raw_sample)
         n = self._n
-        k = 1 + len(self._CTL_COLUMNS)
+        k = 1 + len(self._ROW_SCALARS)
         x, y, heading, vx, vy, wz, speeds, slip, currents = self.plant.derive_samples(rows[:, k + 2 * n:])
+        scalars = {name: rows[:, 1 + j] for j, name in enumerate(self._ROW_SCALARS)}
+        scalars["bus_load_pct"] = self.tap.loads(rows[:, 0], scalars["bus_load_pct"])   # bits booked -> load
         cols = {"t": rows[:, 0], "true_x": x, "true_y": y, "true_heading": heading, "true_vx": vx,
-                "true_vy": vy, "true_wz": wz, **{name: rows[:, 1 + j] for j, name in enumerate(self._CTL_COLUMNS)},
-                "bus_load_pct": self.tap.loads(rows[:, 0], rows[:, self._CTL_COLUMNS.index("bus_load_pct") + 1]),
+                "true_vy": vy, "true_wz": wz, **scalars,
                 "setpoints": rows[:, k:k + n], "measured_wheel_speeds": rows[:, k + n:k + 2 * n],
                 "true_wheel_speeds": speeds, "wheel_slip": slip, "currents": currents}
         return {name: np.ascontiguousarray(cols[name]) for name in self.SCALAR_COLUMNS + self.WHEEL_COLUMNS}
