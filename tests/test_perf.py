@@ -77,5 +77,6 @@ def test_perf_warms_bench_and_floor_up_and_alternates_who_goes_first(monkeypatch
     out = perf.lockstep(None, 1.0, 2)
     assert calls[:2] == [("floor", perf.WARMUP_S), ("bench", perf.WARMUP_S)]
     assert [k for k, _ in calls[2:]] == ["floor", "bench", "bench", "floor", "virtual", "virtual"]
-    assert out["floor"]["cpu_us_per_ms"] == pytest.approx(50.0) and out["lockstep"]["cpu_us_per_ms"] == pytest.approx(80.0)
+    assert out["floor"]["cpu_us_per_ms"] == pytest.approx(50.0)
+    assert out["lockstep"]["cpu_us_per_ms"] == pytest.approx(80.0)
     assert out["floor_ratio_cpu"] == pytest.approx(1.6) and out["floor_ratio"] == pytest.approx(1.6)
