@@ -97,6 +97,15 @@ def wait_for(pred, what: str, timeout: float = GENEROUS_S) -> None:
         time.sleep(0.005)
 
 
+def wait_at_target(node, d: RealTimeDrive, target: int, rad_s: float, what: str) -> None:
+    """0x606C within 2 % of `target` with statusword bit 10 (target reached), then the drive's own
+    estimate at the wheel's `rad_s`: the units 0x606C and 0x60FF are in (a wait, not one reading:
+    a host stall is up to a 5 ms step of the drive, a blip of speed)."""
+    wait_for(lambda: abs(node.tpdo_values.get(0x606C, 0) - target) <= 0.02 * target
+             and node.statusword & 0x0400, what)
+    wait_for(lambda: abs(d.drv.speed_rad_s - rad_s) < 0.2, f"the wheel at {rad_s:g} rad/s")
+
+
 def start_402(net, node, d: RealTimeDrive) -> None:
     """What every BaseNode402 test does after the boot-up: SYNC every 10 ms, NMT start (seen by the
     drive), then the library's own 402 set-up (it reads the TPDO maps)."""
@@ -121,11 +130,7 @@ def test_basenode402_brings_the_drive_to_operation_enabled_and_the_target_veloci
             target = round(8.0 * d.drv.wire.units.vel_per_rad_s)         # 8 rad/s at the wheel
             node.rpdo_pointers[0x60FF].raw = target
             node.rpdo_pointers[0x60FF].pdo_parent.transmit()
-            wait_for(lambda: abs(node.tpdo_values.get(0x606C, 0) - target) <= 0.02 * target
-                     and node.statusword & 0x0400, "0x606C at the target with statusword bit 10")
-            # the drive's own estimate at the wheel's 8 rad/s: the units 0x606C and 0x60FF are in (a
-            # wait, not one reading: a host stall is up to a 5 ms step of the drive, a blip of speed)
-            wait_for(lambda: abs(d.drv.speed_rad_s - 8.0) < 0.2, "the wheel at 8 rad/s")
+            wait_at_target(node, d, target, 8.0, "0x606C at the target with statusword bit 10")
         finally:
             net.sync.stop()
             net.disconnect()
@@ -305,11 +310,7 @@ def test_basenode402_enables_an_emulated_drive_built_from_a_vendor_style_eds(cha
             rp2[0x6040].raw = 0x0F
             rp2[0x60FF].raw = target
             rp2.transmit()
-            wait_for(lambda: abs(node.tpdo_values.get(0x606C, 0) - target) <= 0.02 * target
-                     and node.statusword & 0x0400, "0x606C at the target (TPDO2's event timer)")
-            # the drive's own estimate at the wheel's 8 rad/s: the units 0x606C and 0x60FF are in (a
-            # wait, not one reading: a host stall is up to a 5 ms step of the drive, a blip of speed)
-            wait_for(lambda: abs(d.drv.speed_rad_s - 8.0) < 0.2, "the wheel at 8 rad/s")
+            wait_at_target(node, d, target, 8.0, "0x606C at the target (TPDO2's event timer)")
         finally:
             net.sync.stop()
             net.disconnect()
