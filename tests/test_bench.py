@@ -236,6 +236,20 @@ def test_the_last_telemetry_sample_is_the_plant_at_the_end_of_the_run(cfg):
     assert list(tel["currents"][-1]) == list(currents) and vx > 0.2
 
 
+def test_the_last_telemetry_sample_is_the_controller_at_the_end_of_the_run(cfg):
+    """Every controller column of the last sample is what the controller holds after its last
+    tick (a packed row in the wrong order, or a column cut at the wrong offset, fails here)."""
+    b = Bench(cfg, SHORT)
+    tel = b.run().telemetry
+    c = b.controller
+    got = [tel[k][-1] for k in ("odom_x", "odom_y", "odom_heading", "odom_vx", "odom_vy", "odom_wz",
+                                "cmd_vx", "cmd_vy", "cmd_wz", "slip_residual", "state", "saturations")]
+    assert got == [*c.odom_pose, *c.odom_twist, *c.cmd_twist, c.slip_residual, c.state, c.saturation_events]
+    assert list(tel["setpoints"][-1]) == list(c.wheel_setpoints)
+    assert list(tel["measured_wheel_speeds"][-1]) == list(c.wheel_speeds)
+    assert c.odom_pose[0] > 0.05 and min(abs(s) for s in c.wheel_setpoints) > 1.0 and tel["state"].dtype == float
+
+
 @pytest.mark.parametrize("telemetry_hz", [None, 250.0], ids=["every-tick", "every-4th-tick"])
 def test_the_bus_load_column_is_the_window_of_the_frames_on_the_wire(cfg, telemetry_hz):
     """Worked out again from the frame log: each frame is booked at the first controller tick at

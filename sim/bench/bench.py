@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+import struct
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -545,11 +546,14 @@ class Bench:
     WHEEL_COLUMNS = ("setpoints", "measured_wheel_speeds", "true_wheel_speeds", "wheel_slip", "currents")
 
     def _init_telemetry(self) -> None:
-        # one flat tuple per sample (cheaper than a list per column, and than nested tuples for
-        # numpy): the controller's scalars, its setpoints and measured speeds (N each), then the
-        # plant's raw_sample(); columns are cut out, and the plant's values derived, at the end
-        self._rows: list[tuple] = []
-        self._n = len(self.cfg.wheels)
+        # one row of doubles per sample, packed as it is taken (a list of tuples would keep every
+        # sample's objects alive and convert them at the end): t, the controller's scalars, its
+        # setpoints and measured speeds (N each), then the plant's raw_sample(); numpy reads the
+        # buffer at the end, where the columns are cut out and the plant's values derived
+        n = self._n = len(self.cfg.wheels)
+        self._width = 1 + len(self._ROW_SCALARS) + 2 * n + self.plant.raw_width
+        self._pack = struct.Struct(f"={self._width}d").pack
+        self._buf = bytearray()
 
     def _telemetry_task(self):
         """Every controller tick: the tap books the frames (the load figures do not depend on the
@@ -575,15 +579,15 @@ class Bench:
     def _sample(self, now: float) -> None:
         booked = self.tap.drain(now)
         c = self.controller
-        self._rows.append((now, *c.odom_pose, *c.odom_twist, *c.cmd_twist, c.slip_residual, c.state,
-                           c.saturation_events, booked, *c.wheel_setpoints, *c.wheel_speeds,
-                           *self.plant.raw_sample()))
+        self._buf += self._pack(now, *c.odom_pose, *c.odom_twist, *c.cmd_twist, c.slip_residual, c.state,
+                                c.saturation_events, booked, *c.wheel_setpoints, *c.wheel_speeds,
+                                *self.plant.raw_sample())
 
     def _telemetry(self) -> dict[str, np.ndarray]:
         """The samples as columns: a float array per scalar column, (T, N) per wheel column."""
-        if not self._rows:
+        if not self._buf:
             return {k: np.asarray([], dtype=float) for k in self.SCALAR_COLUMNS + self.WHEEL_COLUMNS}
-        rows = np.array(self._rows, dtype=float)    # (T, 1 + controller scalars + 2N + raw_sample)
+        rows = np.frombuffer(self._buf, dtype="=f8").reshape(-1, self._width)   # (T, width)
         n = self._n
         k = 1 + len(self._ROW_SCALARS)
         x, y, heading, vx, vy, wz, speeds, slip, currents = self.plant.derive_samples(rows[:, k + 2 * n:])

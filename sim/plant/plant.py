@@ -344,6 +344,11 @@ class Plant:
                 c * vxw + s * vyw, -s * vxw + c * vyw, get_w(h),
                 tuple(om), slip, tuple([m.current for m in self.motors]))
 
+    @property
+    def raw_width(self) -> int:
+        """How many values raw_sample() returns: 9 + 2N."""
+        return 9 + 2 * self.n
+
     def raw_sample(self) -> tuple:
         """The state sample() derives its values from, as read, in one flat tuple: (x, y, angle,
         world vx, vy, wz, the last substep's body twist (3), wheel speeds (N), currents (N)).
