@@ -13,8 +13,8 @@ import struct
 
 import pytest
 from odrive_rig import (ADDRESS, BROADCAST, CLEAR_ERRORS, ESTOP, GET_ENCODER, GET_ERROR, GET_IQ, GET_TORQUES,
-                        GET_VERSION, HEARTBEAT, REBOOT, SET_CONTROLLER_MODE, SET_INPUT_TORQUE, SET_LIMITS,
-                        SET_VEL_GAINS, AxisBench, fid, odrive_cfg, peer_db)
+                        GET_VERSION, HEARTBEAT, REBOOT, SET_CONTROLLER_MODE, SET_INPUT_TORQUE, SET_INPUT_VEL,
+                        SET_LIMITS, SET_VEL_GAINS, AxisBench, fid, odrive_cfg, peer_db)
 
 from holocart.bus import cansimple
 
@@ -372,3 +372,43 @@ def test_a_state_the_emulation_does_not_have_is_refused_as_the_firmware_does(fw)
     else:
         assert str(v["Axis_Error"]) == "INVALID_STATE"           # 0.5: the axis error
     b.close()
+
+
+def test_another_axis_commands_and_requests_are_frames_for_someone_else(bench):
+    """An unfiltered bus hands an axis every node's frames: the other axes' commands at the
+    lengths ODrive takes (Clear_Errors, Estop and Reboot padded to 8 bytes, as peers send them)
+    and requests (remote frames) are valid frames for someone else, not rejects; a command
+    shorter than its payload needs is still counted."""
+    import can
+
+    axis = bench.axes[0]
+    other = bench.cfg.wheels[1].node_id
+    frames = [can.Message(arbitration_id=fid(other, cmd), data=bytes(8), is_extended_id=False)
+              for cmd in (CLEAR_ERRORS, ESTOP, REBOOT)]
+    frames += [can.Message(arbitration_id=fid(other, GET_ENCODER), is_remote_frame=True, dlc=8, is_extended_id=False),
+               can.Message(arbitration_id=fid(other, HEARTBEAT), is_remote_frame=True, is_extended_id=False)]
+    rejected, ignored = dict(axis.rejected), axis.rx_ignored
+    for m in frames:
+        axis.on_frame(m)
+    assert dict(axis.rejected) == rejected and axis.rx_ignored == ignored + len(frames)
+    axis.on_frame(can.Message(arbitration_id=fid(other, SET_INPUT_VEL), data=bytes(2), is_extended_id=False))
+    assert axis.rejected["bad_dlc"] == rejected.get("bad_dlc", 0) + 1 and axis.rx_ignored == ignored + len(frames)
+
+
+def test_a_command_whose_dlc_disagrees_with_its_data_is_not_executed(bench):
+    """Set_Input_Vel with 8 data bytes but DLC 0 (on a wire: an empty frame) or 2: counted
+    bad_dlc, the setpoint unchanged; the same bytes with DLC 8 set it."""
+    import can
+
+    arm_all(bench)
+    axis = bench.axes[0]
+    node = bench.cfg.wheels[0].node_id
+    data = struct.pack("<ff", 2.0, 0.0)
+    before = axis.setpoint_speed_rad_s
+    for dlc in (0, 2):
+        msg = can.Message(arbitration_id=fid(node, SET_INPUT_VEL), data=data, is_extended_id=False, check=False)
+        msg.dlc = dlc
+        axis.on_frame(msg)
+    assert axis.rejected["bad_dlc"] == 2 and axis.setpoint_speed_rad_s == before
+    axis.on_frame(can.Message(arbitration_id=fid(node, SET_INPUT_VEL), data=data, is_extended_id=False))
+    assert abs(abs(axis.setpoint_speed_rad_s) - 2.0 / TURNS_PER_RAD) < 1e-6

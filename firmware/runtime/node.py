@@ -63,6 +63,10 @@ class Node:
         self.proto = proto
         self._now = 0.0   # the time of the poll or tick in progress
         self._codec_by_id = self.proto.by_id
+        #: the verdict on a frame no handler takes: a reject reason, or None for a valid frame for
+        #: someone else (default: the protocol's strict DBC check; a profile whose peers send
+        #: other lengths replaces it, as ODrive's lenient commands do)
+        self.classify: Callable[[can.Message], str | None] = self.proto.classify
         self.handlers = {}
         self.raw_handlers = {}
         self.periodic: list[Periodic] = []
@@ -133,6 +137,10 @@ class Node:
     def on_frame(self, msg: can.Message) -> None:
         """Classify, decode and hand the frame to its handler; bad frames are counted, never raised."""
         self.rx_frames += 1
+        if msg.dlc != len(msg.data) and not (msg.is_remote_frame or msg.is_error_frame):
+            # the wire carries DLC bytes: a message whose data disagrees is no frame at all
+            self.rejected["bad_dlc"] += 1
+            return
         aid = msg.arbitration_id
         handler = self.handlers.get(aid)
         if handler is None or msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
@@ -148,7 +156,7 @@ class Node:
                 self.id_clashes += 1   # another node sends with our id: report, as CAN devices do
                 self.on_id_clash(aid)
                 return
-            reason = self.proto.classify(msg)  # same verdict as decode_message, without decoding
+            reason = self.classify(msg)  # by default decode_message's verdict, without decoding
             if reason is not None:
                 self.rejected[reason] += 1
                 return

@@ -188,6 +188,9 @@ class OdriveDriverWire:
         self._pos_offset = 0.0              # Set_Absolute_Position: turns added to the estimate
         self._pending: list[tuple[float, str]] = []   # delayed answers (discovery when unaddressed)
         self.setpoint_frames: tuple[str, ...] = ()
+        self._robot_nodes = frozenset({w.node_id for w in cfg.wheels} | {cansimple.BROADCAST_NODE})
+        self._name_by_cmd = {c.frame_id & cansimple.CMD_MASK: name for name, c in t.items()}
+        driver.classify = self._classify
         driver.clash_faults = False
         self._defaults()
         self._bind(driver.node_id)
@@ -270,6 +273,19 @@ class OdriveDriverWire:
         L = codec.length
         values = dict(zip(codec.signal_names, codec.decode_seq(data[:L].ljust(L, b"\0"))))
         handler(values)
+
+    def _classify(self, msg: can.Message) -> str | None:
+        """The verdict on a frame that is not this axis's: another axis's command is valid at any
+        length its payload allows, and a request (remote frame or no payload) is valid, as that
+        axis takes them; anything else by the strict DBC check."""
+        if not (msg.is_extended_id or msg.is_error_frame or msg.is_fd):
+            node, cmd = cansimple.split_id(msg.arbitration_id)
+            name = self._name_by_cmd.get(cmd)
+            if name is not None and node in self._robot_nodes:
+                if msg.is_remote_frame or not msg.data or len(msg.data) >= self._need[name]:
+                    return None
+                return "bad_dlc"
+        return self.driver.proto.classify(msg)
 
     def _request(self, name: str, node: int) -> None:
         if name == "Address" and not self.addressed:
