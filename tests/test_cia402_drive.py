@@ -293,3 +293,96 @@ def test_a_filtered_bus_gets_only_the_drives_own_frames_not_the_other_nodes():
     r.bus.set_filters(None)
     r.step(msg(0x182, bytes(7)), msg(0x702, b"\x05"))
     assert r.drv.rejected_since(0) == 0 and r.drv.rx_ignored >= 2
+
+
+def _abort_code(answer: bytes) -> int | None:
+    return struct.unpack_from("<I", answer, 4)[0] if answer[0] == 0x80 else None
+
+
+def test_a_restricted_or_ill_formed_sync_or_emcy_cob_id_is_refused_and_nmt_still_works():
+    """COB-ID SYNC 0x000 is NMT's id: accepted, the drive would take every NMT command for a SYNC
+    and could never be reset again. CiA 301 refuses restricted ids (and SYNC generation, bit 30,
+    which this drive cannot do) with abort 0x06090030, and nothing changes."""
+    r = Rig()
+    r.step(n=2)
+    for index, value in ((o.COB_SYNC, 0x000), (o.COB_SYNC, 0x701), (o.COB_SYNC, 0x40000080), (o.COB_SYNC, 0x20000080),
+                         (o.COB_EMCY, 0x000), (o.COB_EMCY, 0x601)):
+        assert _abort_code(r.sdo_write(index, 0, struct.pack("<I", value))) == 0x06090030, hex(value)
+    assert r.sdo_read(o.COB_SYNC) == 0x080 and r.sdo_write(o.COB_EMCY, 0, struct.pack("<I", 0x80000000))[0] == 0x60
+    r.log.clear()
+    r.step(msg(0, b"\x81\x01"), n=150)                          # NMT reset node still resets it
+    assert [bytes(m.data) for m in r.sent(HB)] == [b"\x00", b"\x7f"]
+    assert r.sdo_write(o.COB_SYNC, 0, struct.pack("<I", 0x090))[0] == 0x60       # a free id is taken
+    r.start()
+    r.step(msg(0x090), n=2)
+    assert len(r.sent(TPDO1)) == 1                              # and SYNC is heard there
+
+
+def test_pdo_cob_ids_follow_cia_301_restricted_ids_changes_only_while_off_and_a_mapping_first():
+    r = Rig()
+    r.step(n=2)
+    rpdo1 = struct.unpack("<I", struct.pack("<I", RPDO1))[0]
+    for value in (0x000, 0x601, 0x702, rpdo1 + 1, 0x1000_0000 | rpdo1):  # restricted; new id while on; bits 11-29
+        assert _abort_code(r.sdo_write(o.RPDO_COM, 1, struct.pack("<I", value))) == 0x06090030, hex(value)
+    assert _abort_code(r.sdo_write(0x1803, 1, struct.pack("<I", 0x481))) == 0x06090030   # TPDO4: no mapping
+    assert r.sdo_write(o.RPDO_COM, 1, struct.pack("<I", 0x80000000 | rpdo1))[0] == 0x60  # off ...
+    assert r.sdo_write(o.RPDO_COM, 1, struct.pack("<I", 0x80000000 | 0x000))[0] == 0x60  # (off: any id)
+    assert r.sdo_write(o.RPDO_COM, 1, struct.pack("<I", 0x2A0))[0] == 0x60               # ... a new id, on
+    r.start()
+    assert r.wire.nmt == o.NMT_OPERATIONAL and 0x2A0 in r.drv.raw_handlers and r.drv.raw_handlers[0] == r.wire._on_nmt
+
+
+def test_a_mapping_the_drive_cannot_run_is_refused_when_written_and_nmt_start_still_works():
+    """The drive maps whole bytes of mappable objects, at most 64 bits per PDO, and a mapping
+    changes only with its PDO off and sub-index 0 at 0 (CiA 301): each breach is an SDO abort, so
+    no master can leave the drive with maps it fails to start on."""
+    r = Rig()
+    r.step(n=2)
+    tpdo2 = struct.pack("<I", TPDO2)
+    assert _abort_code(r.sdo_write(0x1A01, 0, b"\0")) == 0x06010000                   # the PDO is on
+    assert r.sdo_write(0x1801, 1, struct.pack("<I", 0x80000000 | TPDO2))[0] == 0x60
+    assert _abort_code(r.sdo_write(0x1A01, 1, struct.pack("<I", 0x60410010))) == 0x06010000  # sub 0 not 0
+    assert r.sdo_write(0x1A01, 0, b"\0")[0] == 0x60
+    for entry in (0x6041000F, 0x60410020, 0x10000020, 0x12340010, 0x60410000):   # 15 bits; too long;
+        # (not mappable; no such object; no bits)
+        assert _abort_code(r.sdo_write(0x1A01, 1, struct.pack("<I", entry))) == 0x06040041, hex(entry)
+    for k, entry in enumerate((0x60640020, 0x606C0020, 0x60410010), start=1):        # 80 bits in all
+        assert r.sdo_write(0x1A01, k, struct.pack("<I", entry))[0] == 0x60
+    assert _abort_code(r.sdo_write(0x1A01, 0, b"\x03")) == 0x06040042
+    assert r.sdo_write(0x1A01, 0, b"\x02")[0] == 0x60 and r.sdo_write(0x1801, 1, tpdo2)[0] == 0x60
+    r.start()
+    r.sync(2)
+    assert r.wire.nmt == o.NMT_OPERATIONAL and [len(m.data) for m in r.sent(TPDO2)] == [8, 8]
+    assert r.drv.rejected_since(0) == 0
+
+
+def test_sdo_segments_without_a_transfer_and_block_downloads_are_aborted_and_counted(caplog):
+    """python canopen's server raises (and logs a traceback) on a segment when no transfer is in
+    progress: the drive answers those, and block downloads, with abort 0x05040001 itself, counts
+    them, and a real segmented download still works."""
+    r = Rig()
+    r.step(n=2)
+    with caplog.at_level("WARNING"):
+        for request in (b"\x00" + bytes(7), b"\x60" + bytes(7), struct.pack("<BHB4x", 0xC6, o.PRODUCER_HB, 0)):
+            r.step(msg(0x601, request))
+            assert _abort_code(bytes(r.sent(0x581)[-1].data)) == 0x05040001, request.hex()
+    assert r.drv.rejected["bad_command"] == 3 and not [x for x in caplog.records if x.levelname == "ERROR"]
+    r.step(msg(0x601, struct.pack("<BHBI", 0x21, o.PRODUCER_HB, 0, 2)))           # segmented, 2 bytes
+    assert bytes(r.sent(0x581)[-1].data)[0] == 0x60
+    r.step(msg(0x601, bytes((0x0B, 0x32, 0x00)) + bytes(5)))                       # the last segment
+    assert bytes(r.sent(0x581)[-1].data)[0] == 0x20 and r.sdo_read(o.PRODUCER_HB) == 50
+    r.step(msg(0x601, b"\x00" + bytes(7)))                                         # that transfer is over
+    assert _abort_code(bytes(r.sent(0x581)[-1].data)) == 0x05040001 and r.drv.rejected["bad_command"] == 4
+
+
+def test_nmt_start_on_maps_it_cannot_run_leaves_the_node_pre_operational_counted():
+    """Maps that bypassed the SDO checks (written into the dictionary directly): NMT start is
+    refused with a warning and a count, the node stays PRE-OPERATIONAL, nothing raises."""
+    r = Rig()
+    r.step(n=2)
+    r.wire.local.data_store.setdefault(0x1A01, {})[1] = struct.pack("<I", 0x6041000F)
+    r.start()
+    assert r.wire.nmt == o.NMT_PREOP and r.drv.rejected["bad_value"] == 1 and r.drv.rejected["handler_error"] == 0
+    del r.wire.local.data_store[0x1A01][1]
+    r.start()
+    assert r.wire.nmt == o.NMT_OPERATIONAL

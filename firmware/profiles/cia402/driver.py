@@ -9,6 +9,9 @@ wall clock: lockstep runs stay deterministic; `canopen`'s periodic-send API is r
   reset sends exactly one boot-up (0x700 + id, ``00``) and the node is PRE-OPERATIONAL; reset
   node also restores the EDS values and restarts the drive (position from 0). Heartbeats
   (``7f`` / ``05`` / ``04``) at the producer time 0x1017, changed at once by an SDO write.
+- SDO: the library's server; a segment of no transfer in progress and a block download are
+  answered here (abort 0x05040001, counted `bad_command`), and writes that would break the
+  node's communication (restricted COB-IDs, mappings it cannot run) are aborted (pdo.check_write).
 - PDOs (holocart/firmware/profiles/cia402/pdo.py): the maps are read from the object dictionary
   when the node starts, so a master's remapping in PRE-OPERATIONAL takes effect. A received
   RPDO is written into the object dictionary (synchronous ones, transmission types 0..240, at
@@ -60,7 +63,7 @@ from holocart.firmware.driver.stop_ramp import STOP_HOLD_MAX_S, STOP_SETTLE_S
 from holocart.firmware.errors import ProtocolError
 from holocart.firmware.profiles.cia402 import objects as o
 from holocart.firmware.profiles.cia402.objects import CW, State
-from holocart.firmware.profiles.cia402.pdo import Pdo, read_pdos, read_u
+from holocart.firmware.profiles.cia402.pdo import Pdo, check_write, read_pdos, read_u
 from holocart.firmware.profiles.cia402.units import AxisUnits, quick_stop_decel
 from holocart.firmware.runtime.node import Periodic
 
@@ -73,6 +76,9 @@ __all__ = ["Cia402DriverWire", "NoThreadsNetwork"]
 
 #: the SDO abort code of a value the drive does not take
 ABORT_VALUE_RANGE = 0x06090030
+#: ... and of a request that no transfer in progress expects, or a block download (not served)
+ABORT_COMMAND = 0x05040001
+_SEGMENT_DOWN, _SEGMENT_UP, _BLOCK_DOWN, _ABORT = 0x00, 0x60, 0xC0, 0x80    # SDO command specifiers
 
 #: (id(cfg), node id) -> {channel: the driver of that channel} (a dual-axis node's wheels)
 _CHANNELS: dict[tuple[int, int], weakref.WeakValueDictionary[int, Any]] = {}
@@ -275,16 +281,20 @@ class Cia402DriverWire:
         self._bootup_due = True
         self._hb_next = math.inf
         self._pending_sync: list[tuple[Pdo, bytes]] = []
+        self._sdo_open: int | None = None       # the segment request a transfer in progress expects
+        self._sdo_mux = (0, 0)                  # its index and sub-index
+        self._sdo_resp: int | None = None       # the command byte the server answered last
         self._read_maps()
         self._read_consumers()
         self._bind()
 
     def _read_maps(self) -> None:
         try:
-            self.rpdo_maps = read_pdos(self.local, o.RPDO_COM, o.RPDO_MAP)
-            self.tpdo_maps = read_pdos(self.local, o.TPDO_COM, o.TPDO_MAP)
+            rpdos = read_pdos(self.local, o.RPDO_COM, o.RPDO_MAP)
+            tpdos = read_pdos(self.local, o.TPDO_COM, o.TPDO_MAP)
         except ValueError as exc:
             raise ProtocolError(f"{self.eds}: {exc}") from None
+        self.rpdo_maps, self.tpdo_maps = rpdos, tpdos
         self._sync_count = {p.number: 0 for p in self.tpdo_maps}
         self._tpdo_next = {p.number: 0.0 for p in self.tpdo_maps}
         self._tpdo_last = {p.number: -math.inf for p in self.tpdo_maps}
@@ -347,8 +357,14 @@ class Cia402DriverWire:
             self._bind()
 
     def _start(self, now: float) -> None:
-        """NMT start: the PDO maps as the object dictionary now says (a master's remapping)."""
-        self._read_maps()
+        """NMT start: the PDO maps as the object dictionary now says (a master's remapping); maps
+        the node cannot run (which check_write keeps SDO from writing) leave it where it is."""
+        try:
+            self._read_maps()
+        except ProtocolError as exc:
+            self.driver.rejected["bad_value"] += 1
+            log.warning("%s: NMT start refused: %s", self.driver.name, exc)
+            return
         self._read_consumers()
         p1 = self.rpdo_maps[0] if self.rpdo_maps else None
         timeout = p1.event_timer_s if p1 is not None and p1.valid else 0.0
@@ -371,7 +387,38 @@ class Cia402DriverWire:
         if msg.is_remote_frame or len(msg.data) != 8:
             self.driver.rejected["bad_dlc"] += 1
             return
-        self.local.sdo.on_request(msg.arbitration_id, bytearray(msg.data), self.driver._now)
+        data = bytearray(msg.data)
+        ccs = data[0] & 0xE0
+        if ccs == _BLOCK_DOWN or ccs in (_SEGMENT_DOWN, _SEGMENT_UP) and ccs != self._sdo_open:
+            # a segment of no transfer in progress (python canopen's server would raise on it), or a
+            # block download: counted, and answered with CiA 301's abort
+            self.driver.rejected["bad_command"] += 1
+            index, sub = struct.unpack_from("<HB", data, 1) if ccs == _BLOCK_DOWN else self._sdo_mux
+            self._send_frame(ids.SDO_TX_BASE + self.node_id, struct.pack("<BHBI", _ABORT, index, sub, ABORT_COMMAND))
+            self._sdo_open = None
+            return
+        self._sdo_resp = None
+        self.local.sdo.on_request(msg.arbitration_id, data, self.driver._now)
+        self._sdo_open = self._transfer_after(ccs, data[0], self._sdo_resp)
+        if ccs not in (_SEGMENT_DOWN, _SEGMENT_UP):
+            self._sdo_mux = struct.unpack_from("<HB", data, 1)
+
+    @staticmethod
+    def _transfer_after(ccs: int, cmd: int, resp: int | None) -> int | None:
+        """The segment request expected next, from this request and the server's answer: a
+        segmented download (initiate without the expedited bit) or upload (answer 0x41) stays open
+        until its last segment (bit 0) or an abort."""
+        if resp is None or resp & 0xE0 == _ABORT or ccs == _ABORT:
+            return None
+        if ccs == 0x20:                                   # initiate download
+            return None if cmd & 0x02 else _SEGMENT_DOWN
+        if ccs in (0x40, 0xA0):                           # initiate upload (a block upload falls back)
+            return _SEGMENT_UP if resp & 0x03 == 0x01 else None
+        if ccs == _SEGMENT_DOWN:
+            return None if cmd & 0x01 else _SEGMENT_DOWN
+        if ccs == _SEGMENT_UP:
+            return None if resp & 0x01 else _SEGMENT_UP
+        return None
 
     def _on_sync(self, msg: can.Message) -> None:
         if self.nmt != o.NMT_OPERATIONAL:
@@ -435,6 +482,7 @@ class Cia402DriverWire:
         return v
 
     def _on_write(self, index: int, subindex: int, od: Any, data: bytes) -> None:
+        check_write(self.local, index, subindex, data)     # (raises the SDO abort; nothing stored)
         self._values.pop(index, None)
         if index == o.CONTROLWORD:
             self._controlword(int.from_bytes(data, "little"))
@@ -780,6 +828,8 @@ class Cia402DriverWire:
 
     def _send_frame(self, can_id: int, data: bytes) -> None:
         drv = self.driver
+        if can_id == ids.SDO_TX_BASE + self.node_id:
+            self._sdo_resp = data[0]
         msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False, timestamp=drv._now)
         try:
             drv.bus.send(msg)
