@@ -175,7 +175,7 @@ def resolve_bus(bus_cfg: Any, spec: str | None = None, *, python_can: bool = Fal
     options = dict(getattr(bus_cfg, "options", None) or {})
     source = "robot config"
     layer: tuple[str, str | None, dict[str, Any]] | None = None
-    if spec:
+    if spec is not None:        # (an empty --bus is a mistake, not "no --bus")
         layer = parse_bus_spec(spec)
         source = "--bus"
     elif python_can:

@@ -40,6 +40,12 @@ def test_bad_specs_are_one_line_value_errors(spec):
     assert isinstance(exc.value, ValueError) and "\n" not in str(exc.value)
 
 
+def test_an_empty_bus_option_is_refused_not_taken_for_the_configs_bus():
+    """`--bus ''` (an unset shell variable) must not quietly open the robot config's bus."""
+    with pytest.raises(BusError, match="empty bus spec"):
+        open_bus(BusConfig(interface="virtual", channel="fac"), spec="")
+
+
 def test_unknown_interface_is_named():
     with pytest.raises(BusError, match="unknown CAN interface 'nosuchcan'") as exc:
         open_bus(BusConfig(), spec="nosuchcan:x")

@@ -227,7 +227,7 @@ def _host_choice(args, name: str):
         cfg = load_robot(args.config)
         cfg_bus, rate = cfg.bus, cfg.bus.protocol.command_rate_hz
         args.robot = cfg    # the host frames go where the robot puts them (bus.host_id_base)
-    if not args.bus and not args.config:
+    if args.bus is None and not args.config:
         from holocart.bus.factory import python_can_config
 
         if not python_can_config():
