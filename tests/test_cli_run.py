@@ -202,8 +202,44 @@ def test_a_phase_cut_short_by_duration_is_not_judged_for_tracking(tmp_path, caps
     assert rows["forward"]["settled"] and not rows["strafe_left"]["settled"]
     check = next(c for c in s["expectations"]["checks"] if c["kind"] == "max_twist_error")
     assert check["passed"] and "cut short by the end of the run: strafe_left" in check["detail"]
-    # nothing settled at all: the tracking expectation cannot pass by checking nothing
-    assert main(["run", MECANUM, "--duration", "0.1", "--out", str(tmp_path / "b"), "--no-plot"]) == 1
+    # the table says so too, instead of the twist the phase had not reached yet
+    strafe = next(l for l in capsys.readouterr().out.splitlines() if l.startswith("strafe_left"))
+    assert "not settled" in strafe and "0.7071" not in strafe
+    # nothing settled at all: the tracking expectation is not judged (it neither passes by
+    # checking nothing nor fails for what the end of the run did); the odometry one still judges
+    assert main(["run", MECANUM, "--duration", "0.1", "--out", str(tmp_path / "b"), "--no-plot"]) == 0
+    out = capsys.readouterr().out
+    assert "[NOT JUDGED] tracks every phase: no phase ran long enough to settle before the end of the run " \
+           "(cut short: forward)" in out and "[PASS] odometry stays close to truth" in out
     s = json.loads((tmp_path / "b" / "summary.json").read_text())
     check = next(c for c in s["expectations"]["checks"] if c["kind"] == "max_twist_error")
-    assert not check["passed"] and "no phase ran long enough to settle" in check["detail"]
+    assert check["judged"] is False and check["passed"] is None
+    assert s["expectations"]["passed"] is True and s["expectations"]["not_judged"] == 2
+
+
+def test_tracking_a_phase_that_begins_after_the_run_is_not_judged_but_bad_tracking_fails(tmp_path, capsys):
+    text = SHORT.split("events:")[0] + "expect:\n  - {name: strafes, max_twist_error: 0.05, phase: strafe}\n"
+    assert main(["run", MECANUM, "--scenario", write(tmp_path, text), "--duration", "0.5",
+                 "--out", str(tmp_path / "a"), "--no-plot"]) == 1   # nothing judged: cannot pass
+    assert "[NOT JUDGED] strafes: no phase ran long enough to settle before the end of the run " \
+           "(begins after it: strafe)" in capsys.readouterr().out
+    # a phase that ran and settled, tracked worse than asked: a failure
+    tight = text.replace("max_twist_error: 0.05", "max_twist_error: 0.00001")
+    assert main(["run", MECANUM, "--scenario", write(tmp_path, tight), "--out", str(tmp_path / "b"), "--no-plot"]) == 1
+    assert "[FAIL] strafes: worst phase strafe: twist error" in capsys.readouterr().out
+
+
+def test_a_failed_run_piped_into_a_reader_that_leaves_still_writes_and_exits_1(tmp_path):
+    # `holocart run ... | head -1`: the reader closes the pipe after the first line; the run
+    # still writes its outputs and returns its own exit code (not 0 for a failure)
+    wrong = SHORT.replace("pose: [0.25, 0.18, 0]", "pose: [1.0, 0.0, 0]")
+    for name, scenario, code in (("fails", wrong, 1), ("passes", SHORT, 0)):
+        out = tmp_path / name
+        proc = subprocess.Popen([sys.executable, "-m", "holocart.sim.cli.main", "run", MECANUM, "--scenario",
+                                 write(tmp_path, scenario, f"{name}.yaml"), "--out", str(out), "--no-plot"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
+        assert proc.stdout is not None and proc.stdout.readline().startswith(b"holocart run: mecanum4")
+        proc.stdout.close()
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == code and err == b"", err
+        assert json.loads((out / "summary.json").read_text())["expectations"]["passed"] is (code == 0)

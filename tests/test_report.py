@@ -20,10 +20,10 @@ from holocart.sim.bench.scenario import demo, load_scenario
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _figure(robot: str, scenario):
-    cfg = load_robot(ROOT / "configs" / f"{robot}.yaml")
+def _figure(robot: str, scenario, overrides=(), duration_s=None):
+    cfg = load_robot(ROOT / "configs" / f"{robot}.yaml", overrides)
     sc = scenario if not isinstance(scenario, str) else load_scenario(ROOT / "configs" / "scenarios" / f"{scenario}.yaml", cfg)
-    result = Bench(cfg, sc).run()
+    result = Bench(cfg, sc, duration_s=duration_s).run()
     summary = build_summary(cfg, sc, result, 0, "lockstep")
     return figure(**report_inputs(cfg, sc, result, summary))
 
@@ -119,6 +119,22 @@ def test_a_silent_wheel_says_why_its_line_stops(silent_fig):
     assert np.isnan(y[t > 2.0]).all() and np.isfinite(y[t < 2.0]).all()   # not a flat 10 rad/s
     other = next(l for l in wheels.get_lines() if l.get_label() == "front_left measured")
     assert np.isfinite(np.asarray(other.get_ydata())).all()
+
+
+@pytest.mark.parametrize("robot, overrides", [("mecanum4", ()), ("mecanum4_odrive", ()), ("mecanum4_dji", ()),
+                                              ("mecanum4_cia402", ("wheels.1.node_id=20",))])
+def test_the_report_finds_the_feedback_frames_in_the_robots_own_protocol(robot, overrides):
+    # frame_loss drops every feedback frame of wheel 1 (named by `frames:`, not by id) at 3.2 s:
+    # only that wheel's line stops, whatever protocol and node ids carry it (ODrive numbers its
+    # axes from 0; a CANopen node id beyond holocart.dbc's DriverFeedback_1..8)
+    import matplotlib.pyplot as plt
+
+    fig = _figure(robot, "frame_loss", overrides, duration_s=3.4)
+    try:
+        name = load_robot(ROOT / "configs" / f"{robot}.yaml", overrides).wheels[1].name
+        assert [t.get_text() for t in fig._holocart_labels["wheels"]] == [f"{name}: no feedback from 3.2 s"]
+    finally:
+        plt.close(fig)
 
 
 def test_matplotlib_is_imported_only_to_draw():

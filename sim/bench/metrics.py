@@ -104,7 +104,9 @@ def _at_index(t: np.ndarray, at_s: float | None) -> int:
 
 def check(exp: Expectation, tel: dict, scenario: Scenario, event_times: list[float],
           start_pose, state_names: dict[int, str], event_slots: list[int | None] | None = None) -> dict:
-    """Evaluate one expectation: {'name', 'kind', 'passed', 'detail'}.
+    """Evaluate one expectation: {'name', 'kind', 'passed', 'detail'}; with 'judged': False and
+    'passed': None when the end of the run left nothing to judge (a tracking check whose phases
+    it cut short before they settled).
 
     event_slots: the wheel slot each event acts on (None: no wheel), for `wheels: others`."""
     t = tel["t"]
@@ -157,12 +159,19 @@ def check(exp: Expectation, tel: dict, scenario: Scenario, event_times: list[flo
                 if exp.phase is None or r["phase"] == exp.phase]
         cut = [r["phase"] for r in rows if not r["settled"]]   # the run ended before they settled
         rows = [r for r in rows if r["settled"]]
+        # the phase named begins after the end of the run: nothing of it to judge
+        unborn = [p.name for p, start, _ in scenario.phase_times()
+                  if exp.phase == p.name and len(t) and start > t[-1]]
         if rows:
             assert exp.max_twist_error is not None
             bound = exp.max_twist_error
             worst_row = max(rows, key=lambda r: r["twist_error"])
             passed = all(r["twist_error"] <= bound for r in rows)
             detail = f"worst phase {worst_row['phase']}: twist error {worst_row['twist_error']:.3f}"
+        elif cut or unborn:   # the run's end, not the robot, left nothing to judge: not judged, not failed
+            detail = "no phase ran long enough to settle before the end of the run" + (
+                f" (cut short: {', '.join(cut)})" if cut else f" (begins after it: {', '.join(unborn)})")
+            return {"name": name, "kind": kind, "passed": None, "judged": False, "detail": detail}
         else:
             passed, detail = False, "no phase ran long enough to settle"
         if cut:

@@ -36,27 +36,40 @@ def event_label(ev, wheel_names: list[str], slot: int | None) -> str:
     return d
 
 
-def events_for_report(scenario, wheel_names: list[str], slots: list | None,
-                      node_ids: list[int] | None = None) -> list[dict]:
-    """The scenario's events as the report draws them: time, end (or None), kind, label, wheel,
-    and `mute`: the slots whose feedback the event stops (a silent driver; every frame of a
-    driver's DriverFeedback dropped), for which the controller only holds the last value."""
-    from holocart.bus.codec import protocol
+def fault_ids(ev, cfg) -> set[int] | None:
+    """The ids a bus fault acts on, as the bench resolves them (Bench._event_ids): `ids`, and the
+    ids the robot's drivers protocol gives the `frames` of `wheels` (None: every id)."""
+    from holocart.firmware.profiles import driver_client
+    from holocart.sim.bench.scenario import event_slots
 
+    if not ev.ids and not ev.frames:
+        return None
+    client = driver_client(cfg)
+    return set(ev.ids or ()) | {i for what in ev.frames or () for s in event_slots(ev, cfg)
+                                for i in client.frame_ids(cfg, what, s)}
+
+
+def events_for_report(scenario, cfg, slots: list | None) -> list[dict]:
+    """The scenario's events as the report draws them: time, end (or None), kind, label, wheel,
+    and `mute`: the slots whose feedback the event stops (a silent driver; every feedback frame
+    of a wheel, in the robot's drivers protocol, dropped), for which the controller only holds
+    the last value."""
+    from holocart.firmware.profiles import driver_client
+
+    names = [w.name for w in cfg.wheels]
     slots = slots or [None] * len(scenario.events)
-    feedback = {}
-    if node_ids:
-        p = protocol()
-        feedback = {p.node("DriverFeedback", n).frame_id: k for k, n in enumerate(node_ids)}
+    client = driver_client(cfg)
+    feedback = [set(client.frame_ids(cfg, "feedback", k)) for k in range(len(cfg.wheels))]
     out = []
     for e, s in zip(scenario.events, slots):
         mute = []
         if e.do == "driver_silent" and s is not None:
             mute = [s]
         elif e.do in ("drop", "bus_off") and e.probability >= 1.0:
-            mute = sorted(feedback.values()) if not e.ids else sorted(feedback[i] for i in e.ids if i in feedback)
+            ids = fault_ids(e, cfg)
+            mute = [k for k, f in enumerate(feedback) if f and (ids is None or f <= ids)]
         out.append({"t": e.at_s, "end": None if e.for_s is None else e.at_s + e.for_s, "do": e.do,
-                    "label": event_label(e, wheel_names, s), "slot": s, "mute": mute})
+                    "label": event_label(e, names, s), "slot": s, "mute": mute})
     return out
 
 

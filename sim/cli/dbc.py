@@ -13,9 +13,11 @@ import argparse
 import fnmatch
 import json
 import sys
+from pathlib import Path
 from typing import Any
 
 from holocart.bus.bits import stuffed_bounds
+from holocart.firmware.errors import UsageError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,9 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profile", choices=("holocart", "odrive"), default="holocart",
                         help="the drivers protocol whose frames to print: holocart (bus/holocart.dbc) or odrive "
                              "(ODrive CAN Simple, from ODrive's DBC; ids at --node)")
-    parser.add_argument("--firmware", choices=("0.5", "0.6"), default="0.6",
+    parser.add_argument("--firmware", choices=("0.5", "0.6"),
                         help="with --profile odrive: the ODrive firmware line (default 0.6)")
-    parser.add_argument("--node", type=int, default=0, metavar="ID",
+    parser.add_argument("--node", type=int, metavar="ID",
                         help="with --profile odrive: the node id the ids are shown for (0..62, default 0)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a text table")
     parser.add_argument("--message", "-m", metavar="PATTERN", action="append",
@@ -145,7 +147,28 @@ def format_table(msgs: list[dict], layout: bool = False, comments: bool = False,
     return "\n".join(lines).rstrip() + "\n"
 
 
+def load_error(path: str, exc: Exception) -> str:
+    """One line saying why `path` is not a DBC holocart can read: where (file:line:column when the
+    parser says) and what, without cantools' traceback or the other formats it tried."""
+    if isinstance(exc, OSError):
+        return f"{path}: cannot read: {exc.strerror or exc}"
+    try:
+        if not Path(path).read_bytes().strip():
+            return f"{path}: empty file, not a DBC"
+    except OSError:
+        pass
+    cause = getattr(exc, "e_dbc", None) or exc   # cantools: the DBC parser's own error
+    line, column = getattr(cause, "line", None), getattr(cause, "column", None)
+    if isinstance(line, int) and isinstance(column, int):
+        return f"{path}:{line}:{column}: not a DBC: invalid syntax"
+    text = str(cause).strip().splitlines()[0] if str(cause).strip() else type(cause).__name__
+    text = "".join(c if c.isprintable() else "?" for c in text.strip('"'))
+    return f"{path}: not a valid DBC: {text}"
+
+
 def run(args: argparse.Namespace) -> int:
+    import cantools
+
     from holocart.bus.codec import protocol
     from holocart.bus.dbc import DBC_PATH
 
@@ -153,24 +176,30 @@ def run(args: argparse.Namespace) -> int:
     profile = getattr(args, "profile", "holocart")
     source = str(path or DBC_PATH)
     what = ""
+    node, fw = getattr(args, "node", None), getattr(args, "firmware", None)
+    if profile != "odrive":   # ODrive's table is per node and firmware line; holocart.dbc's is not
+        given = [f"{o} {v}" for o, v in (("--node", node), ("--firmware", fw)) if v is not None]
+        if given:
+            raise UsageError(f"dbc: {' and '.join(given)}: only with --profile odrive")
     if profile == "odrive":
         from holocart.bus import cansimple
         from holocart.bus.codec import Protocol
 
-        node = getattr(args, "node", 0)
-        fw = getattr(args, "firmware", "0.6")
+        node = 0 if node is None else node
+        fw = fw or "0.6"
         if path:
-            print("holocart: dbc: --dbc and --profile odrive exclude each other", file=sys.stderr)
-            return 2
+            raise UsageError("dbc: --dbc and --profile odrive exclude each other")
         if not 0 <= node <= cansimple.MAX_NODE_ID:
-            print(f"holocart: dbc: --node {node}: an ODrive node id is 0..{cansimple.MAX_NODE_ID}", file=sys.stderr)
-            return 2
+            raise UsageError(f"dbc: --node {node}: an ODrive node id is 0..{cansimple.MAX_NODE_ID}")
         from holocart.firmware.config import OdriveConfig
 
         defaults = OdriveConfig.model_validate({"firmware": fw})
         codecs = []
+        axis = f"ODrive_Axis{node}"   # the DBC's name of node 0 (ODrive_Axis0), as the node shown
         for name, t in cansimple.templates(fw).items():
-            c = t.moved(cansimple.frame_id(node, t.frame_id))
+            c = t.moved(cansimple.frame_id(node, t.frame_id),
+                        senders=tuple(axis if n == "ODrive_Axis0" else n for n in t.senders),
+                        receivers=tuple(axis if n == "ODrive_Axis0" else n for n in t.receivers))
             # the period holocart's emulated axis uses (the config's default), not the DBC's
             field = cansimple.CYCLIC[fw].get(name)
             c.cycle_time_ms = (getattr(defaults, field) or None) if field else None
@@ -184,17 +213,14 @@ def run(args: argparse.Namespace) -> int:
     else:
         try:
             proto = protocol(str(path) if path else None)
-        except (OSError, ValueError, NotImplementedError) as exc:  # cantools parse errors are ValueErrors
-            text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            print(f"holocart: {path or DBC_PATH}: cannot load DBC: {text}", file=sys.stderr)
-            return 2
+        except (OSError, ValueError, NotImplementedError, cantools.database.Error) as exc:
+            raise UsageError(load_error(str(path or DBC_PATH), exc)) from None
     msgs = describe(proto)
     patterns = getattr(args, "message", None)
     if patterns:
         msgs = [m for m in msgs if any(fnmatch.fnmatchcase(m["name"], p) for p in patterns)]
-        if not msgs:
-            print(f"holocart: no message matches {', '.join(patterns)}", file=sys.stderr)
-            return 1
+        if not msgs:   # a pattern that names nothing is a mistake in the command, not a finding
+            raise UsageError(f"dbc: --message {', '.join(patterns)}: no message of {source} matches")
     if getattr(args, "json", False):
         json.dump({"dbc": source, "profile": profile, "messages": msgs}, sys.stdout, indent=2)
         sys.stdout.write("\n")

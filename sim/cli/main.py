@@ -75,13 +75,48 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _silence_stdout() -> None:
-    """After EPIPE on stdout: point it at /dev/null so the interpreter's final flush is quiet."""
+    """After EPIPE on stdout: point it at /dev/null, so what is still written (and the
+    interpreter's final flush) goes nowhere, quietly."""
     try:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         os.close(devnull)
     except (OSError, ValueError, AttributeError):  # not a real file (e.g. captured in a test)
         pass
+
+
+class _ReaderMayLeave:
+    """stdout while a command runs: once its reader has gone (`holocart run ... | head -1`), the
+    rest of the output goes to /dev/null and the command carries on to its own exit code."""
+
+    def __init__(self, stream):
+        self._stream = stream
+        self._gone = False
+
+    def write(self, text: str) -> int:
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:
+            self._leave()
+            return len(text)
+
+    def flush(self) -> None:
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            self._leave()
+
+    def _leave(self) -> None:
+        if not self._gone:
+            self._gone = True
+            _silence_stdout()
+        try:   # what was buffered for the reader goes to /dev/null now
+            self._stream.flush()
+        except (BrokenPipeError, ValueError):  # (a stream that is not a real file: dropped by its owner)
+            pass
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -93,13 +128,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
+    stdout = sys.stdout
+    sys.stdout = _ReaderMayLeave(stdout)  # type: ignore[assignment]
     try:
         code = int(args._run(args) or 0)
-        sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit
+        sys.stdout.flush()  # a closed pipe shows here at the latest, not in the interpreter's exit
         return code
-    except BrokenPipeError:  # `holocart dbc | head`: the reader has all it wanted (before OSError)
-        _silence_stdout()
-        return 0
     except HolocartError as exc:   # bad input of any kind: one line, exit 2
         print(f"holocart: {exc}", file=sys.stderr)
         return 2
@@ -109,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("holocart: interrupted", file=sys.stderr)
         return 130
+    finally:
+        sys.stdout = stdout
 
 
 def _one_line(exc: BaseException) -> str:

@@ -162,9 +162,11 @@ def summary_table(summary: dict) -> str:
     rows = [f"{'phase':<14} {'frame':<5} {'commanded':>22} {'achieved':>22} {'twist err':>9} "
             f"{'pose err m':>10} {'odom err m':>10} {'sat':>4}"]
     for r in summary["phases"]:
-        rows.append(f"{r['phase']:<14} {r['frame']:<5} {_fmt3(r['commanded']):>22} {_fmt3(r['achieved']):>22} "
-                    f"{r['twist_error']:>9.4f} {r['pose_error_m']:>10.3f} {r['odometry_error_m']:>10.3f} "
-                    f"{r['saturation_events']:>4}")
+        # a phase the end of the run cut short before it settled: its tracking is not judged
+        tracked = (f"{_fmt3(r['achieved']):>22} {r['twist_error']:>9.4f}" if r.get("settled", True)
+                   else f"{'not settled':>22} {'-':>9}")
+        rows.append(f"{r['phase']:<14} {r['frame']:<5} {_fmt3(r['commanded']):>22} {tracked} "
+                    f"{r['pose_error_m']:>10.3f} {r['odometry_error_m']:>10.3f} {r['saturation_events']:>4}")
     s = summary
     lat = s.get("loop", {})
     rows.append("")
@@ -198,9 +200,9 @@ def build_summary(cfg, scenario, result, args_seed: int, mode: str) -> dict:
     for i, e in enumerate(scenario.expect):
         why = scenario.not_judged(i, result.sim_s)
         if why is None:
-            checks.append(dict(metrics.check(e, tel, scenario, result.event_times, result.start_pose, state_names,
-                                             result.event_slots),
-                               judged=True))
+            c = metrics.check(e, tel, scenario, result.event_times, result.start_pose, state_names, result.event_slots)
+            c.setdefault("judged", True)   # (False: the run's end left it nothing to judge)
+            checks.append(c)
         else:  # beyond a run cut short by --duration: said, not silently judged at the end
             checks.append({"name": e.name or e.kind, "kind": e.kind, "passed": None, "judged": False,
                            "detail": why})
@@ -286,8 +288,7 @@ def report_inputs(cfg, scenario, result, summary: dict) -> dict:
     tel = result.telemetry
     names = [w.name for w in cfg.wheels]
     tx, ty, _ = metrics.truth_in_odom_frame(tel, result.start_pose)
-    events = [e for e in events_for_report(scenario, names, result.event_slots, [w.node_id for w in cfg.wheels])
-              if e["t"] <= result.sim_s]
+    events = [e for e in events_for_report(scenario, cfg, result.event_slots) if e["t"] <= result.sim_s]
     return {"tel": dict(tel, odometry_error_m=metrics.odometry_error(tel, result.start_pose)),
             "phases": summary["phases"], "wheel_names": names,
             "title": f"{cfg.name} — {scenario.name} ({summary['mode']})", "odom_truth": (tx, ty),

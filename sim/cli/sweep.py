@@ -66,6 +66,11 @@ def _fmt(x, unit: str = "", digits: int = 3) -> str:
     return "—" if x is None else f"{x:.{digits}g}{unit}"
 
 
+def _pct(share: float | None) -> str:
+    """A share (1.0: all of it) as a whole percentage, "99 %" (not %g's "1e+02 %")."""
+    return "—" if share is None else f"{100 * share:.0f} %"
+
+
 def run(args) -> int:
     from holocart.sim.cli.run import prepare_out
     from holocart.sim.sweep.engine import parse_engine
@@ -96,7 +101,7 @@ def run(args) -> int:
     if s["ran"]:
         print(f"ran {s['ran']} in {t['elapsed_s']:.1f} s on {s['engine']} ({s['workers']} worker{'s' * (s['workers'] != 1)}): "
               f"{_fmt(t['throughput_runs_per_s'], ' runs/s')}, {_fmt(t['run_s_mean'], ' s')} per run "
-              f"({_fmt(t['cpu_share'] and 100 * t['cpu_share'], ' %', 2)} of it on a CPU), "
+              f"({_pct(t['cpu_share'])} of it on a CPU), "
               f"engine overhead {_fmt(t['overhead_per_run_ms'], ' ms')} per run, start-up "
               f"{t['engine_start_s']:.2f} s" + (f", {t['worker_losses']} workers lost"
                                                  if t["worker_losses"] else ""))
