@@ -3,12 +3,14 @@
 Every part (model, controller, drivers, plant, bus) reads the same `RobotConfig`. Units are SI
 and carried in the field names (`radius_m`, `mass_kg`); angles people write are in degrees
 (`*_deg`) and exposed in radians by properties. Every number is finite and within a physical
-range (the bounds below). Errors are one line:
+range (the bounds below); every value has its field's YAML type (no `true` for 1 kg, no "1" for
+a node id, no 1 for yes). Errors are one line:
 `configs/x.yaml:14: wheels[2].radius_m: must be >= 0.005, got -0.05`.
 
 Files are read defensively: at most MAX_FILE_BYTES, UTF-8 (or UTF-16/32, detected as YAML 1.2
 says), nesting at most MAX_DEPTH deep and aliases expanding to at most MAX_NODES nodes,
-all checked on the event stream before any tree is built.
+all checked on the event stream before any tree is built; a key written twice in one mapping
+is refused (PyYAML would keep the last silently).
 """
 
 from __future__ import annotations
@@ -17,12 +19,13 @@ import codecs
 import difflib
 import functools
 import math
+import re
 import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, field_validator, model_validator
 
 from holocart.bus.budget import static_budget
 from holocart.bus.dbc import node_ids
@@ -46,15 +49,19 @@ WorldLength = Annotated[float, Field(ge=-10_000.0, le=10_000.0)]  # a coordinate
 Angle = Annotated[float, Field(ge=-360.0, le=360.0)]             # deg
 Rate = Annotated[float, Field(ge=0.1, le=10_000.0)]              # a loop or transmit rate, Hz
 Timeout = Annotated[float, Field(ge=1e-3, le=3600.0)]            # s
-Point = tuple[Length, Length]
-WorldPoint = tuple[WorldLength, WorldLength]
+#: on a tuple field: the list YAML writes is taken as the tuple (its items stay strict)
+FromList = Strict(False)
+Point = Annotated[tuple[Length, Length], FromList]
+WorldPoint = Annotated[tuple[WorldLength, WorldLength], FromList]
 
 
 class ConfigModel(BaseModel):
     """The base of every file model (robots, scenarios, sweeps): unknown keys are errors, values
-    are frozen once loaded, and every number is finite."""
+    are frozen once loaded, and every number is finite. Strict: a value must have its field's
+    type (a float takes an int, nothing takes a bool or a string for a number, a bool takes only
+    true or false), where pydantic's lax mode would turn `true` into 1 and "1" into 1."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
 
 class FieldError(ValueError):
@@ -149,7 +156,8 @@ class WheelConfig(ConfigModel):
     """One roller-carrying wheel, in the body frame (REP-103)."""
 
     name: Annotated[str, Field(min_length=1)]
-    position_m: tuple[Annotated[float, Field(ge=-10.0, le=10.0)], Annotated[float, Field(ge=-10.0, le=10.0)]]
+    position_m: Annotated[tuple[Annotated[float, Field(ge=-10.0, le=10.0)], Annotated[float, Field(ge=-10.0, le=10.0)]],
+                          FromList]
     rolling_direction_deg: Angle = 0.0
     radius_m: Annotated[float, Field(ge=0.005, le=2.0)]
     roller_angle_deg: float = 0.0
@@ -236,6 +244,7 @@ STOP_MODE_DEFAULTS: dict[str, dict[str, str]] = {
 }
 
 Period_ms = Annotated[int, Field(ge=0, le=65_535)]     # a cyclic message period in ms, 0 = off
+Byte = Annotated[int, Field(ge=0, le=255)]
 
 
 class OdriveConfig(ConfigModel):
@@ -257,8 +266,7 @@ class OdriveConfig(ConfigModel):
     serial_base: Annotated[int, Field(ge=0, le=(1 << 48) - 64)] = 0x3A0000000000  # serial = base + node id
     calibration_s: Annotated[float, Field(ge=0.0, le=60.0)] = 2.0   # a requested calibration runs this long
     vel_ramp_rate: Annotated[float, Field(gt=0.0, le=1e6)] = 1.0    # VEL_RAMP input mode, unit/s² (ODrive's default)
-    hw_version: tuple[Annotated[int, Field(ge=0, le=255)], Annotated[int, Field(ge=0, le=255)],
-                      Annotated[int, Field(ge=0, le=255)]] = (4, 4, 58)   # Get_Version: ODrive Pro 58 V
+    hw_version: Annotated[tuple[Byte, Byte, Byte], FromList] = (4, 4, 58)   # Get_Version: ODrive Pro 58 V
     estop_ramp: bool = True   # the controller's e-stop: brake along drivers.stop_ramp_rad_s2, then Estop
     #: the controller's ENABLE gives each axis this long to report CLOSED_LOOP_CONTROL in its
     #: heartbeat (then DRIVER_DISABLED); at least 3 heartbeat periods are always given
@@ -524,7 +532,8 @@ class FrictionPatch(ConfigModel):
 class ArenaConfig(ConfigModel):
     """Walls around the origin (a size_m rectangle; omit for open floor), obstacles, patches."""
 
-    size_m: tuple[Annotated[float, Field(ge=0.1, le=20_000.0)], Annotated[float, Field(ge=0.1, le=20_000.0)]] | None = (10.0, 10.0)
+    size_m: Annotated[tuple[Annotated[float, Field(ge=0.1, le=20_000.0)], Annotated[float, Field(ge=0.1, le=20_000.0)]],
+                      FromList] | None = (10.0, 10.0)
     obstacles: list[Obstacle] = Field(default_factory=list, max_length=1000)
     patches: list[FrictionPatch] = Field(default_factory=list, max_length=1000)
 
@@ -542,7 +551,7 @@ class PlantConfig(ConfigModel):
     friction_iterations: Annotated[int, Field(ge=1, le=100)] = 4
     load_transfer: bool = False
     encoder_noise_counts: Annotated[float, Field(ge=0.0, le=1000.0)] = 0.0
-    initial_pose: tuple[WorldLength, WorldLength, Angle] = Field(
+    initial_pose: Annotated[tuple[WorldLength, WorldLength, Angle], FromList] = Field(
         default=(0.0, 0.0, 0.0), description="start pose in the world: [x_m, y_m, heading_deg]")
     arena: ArenaConfig = ArenaConfig()
 
@@ -851,6 +860,17 @@ def _yaml_error(exc: yaml.YAMLError, source: str, text: str) -> ConfigError:
     return ConfigError(f"{where}: invalid YAML: {problem}")
 
 
+class YamlLoader(yaml.SafeLoader):
+    """What every holocart file and --set value is read with: PyYAML's safe loader, reading `1e-3`
+    and `1.0e6` as numbers as YAML 1.2 does (YAML 1.1 wants `1.0e-3` and `1.0e+6`; PyYAML makes
+    the others strings, which the strict models would refuse as numbers). "1e-3" quoted is text."""
+
+
+YamlLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9][0-9_]*)[eE][-+]?[0-9]+$"), list("-+.0123456789"))
+
+
 def _event_loader():
     return getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml's parser: ~20x faster here
 
@@ -925,12 +945,38 @@ def _scan(text: str, source: str, loader) -> None:
                               "(aliases repeated over and over?)")
 
 
+def _refuse_duplicate_keys(root, source: str) -> None:
+    """PyYAML keeps the last of two equal keys silently: a setting written twice would lose one.
+    Walks the composed nodes (before merge keys are applied), each node once however many aliases
+    name it."""
+    todo = [root] if root is not None else []
+    seen: set[int] = set()
+    while todo:
+        node = todo.pop()
+        if id(node) in seen:
+            continue
+        seen.add(id(node))
+        if isinstance(node, yaml.MappingNode):
+            keys: dict[str, int] = {}
+            for k, v in node.value:
+                if isinstance(k, yaml.ScalarNode):
+                    if k.value in keys:
+                        raise ConfigError(f"{source}:{k.start_mark.line + 1}: duplicate key '{k.value}' (also "
+                                          f"line {keys[k.value]}): each key may appear once")
+                    keys[k.value] = k.start_mark.line + 1
+                todo.append(v)
+        elif isinstance(node, yaml.SequenceNode):
+            todo.extend(node.value)
+
+
 def _compose(text: str, source: str) -> tuple[Any, Any]:
-    """(data, root node) of one YAML document, after _check_structure bounded it."""
+    """(data, root node) of one YAML document, after _check_structure bounded it and
+    _refuse_duplicate_keys found every key once."""
     _check_structure(text, source)
-    loader = yaml.SafeLoader(text)
+    loader = YamlLoader(text)
     try:
         node = loader.get_single_node()
+        _refuse_duplicate_keys(node, source)
         data = loader.construct_document(node) if node is not None else None
     except yaml.YAMLError as exc:
         raise _yaml_error(exc, source, text) from None
@@ -994,7 +1040,8 @@ _MESSAGES = {
     "float_parsing": lambda e: "must be a number",
     "float_type": lambda e: "must be a number",
     "int_parsing": lambda e: "must be an integer",
-    "int_type": lambda e: "must be an integer",
+    "int_type": lambda e: ("must be a finite number" if isinstance(e["input"], float) and not math.isfinite(e["input"])
+                           else "must be an integer"),
     "int_from_float": lambda e: "must be an integer",
     "bool_parsing": lambda e: "must be true or false",
     "bool_type": lambda e: "must be true or false",
@@ -1052,7 +1099,8 @@ def _describe(model: type[BaseModel], err: dict) -> str:
         return msg
     text = _MESSAGES.get(kind, lambda e: e["msg"][0].lower() + e["msg"][1:])(err)
     if kind != "missing" and "input" in err and not isinstance(err["input"], (dict, list)):
-        got = repr(err["input"]) if isinstance(err["input"], str) else str(err["input"])
+        v = err["input"]
+        got = repr(v) if isinstance(v, str) else str(v).lower() if isinstance(v, bool) else str(v)   # YAML's true
         text += f", got {got if len(got) <= 60 else got[:57] + '...'}"
     return text
 
@@ -1107,7 +1155,8 @@ def read_yaml(path: str | Path) -> tuple[Any, str]:
 
     Refused, each in one line: unreadable files, more than MAX_FILE_BYTES, text that is not
     UTF-8 (or UTF-16/32 with a byte-order mark), invalid YAML, nesting deeper than MAX_DEPTH,
-    aliases expanding past MAX_NODES, and anything but a mapping at the top.
+    aliases expanding past MAX_NODES, a key written twice in one mapping, and anything but a
+    mapping at the top.
     """
     try:
         with open(path, "rb") as f:

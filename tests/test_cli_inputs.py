@@ -4,6 +4,7 @@ bus logs read as any capture (channel name, absolute times) in python-can and ca
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -427,3 +428,19 @@ def test_console_script_refuses_bad_arguments_with_exit_2_and_one_line(tmp_path,
     lines = r.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith("holocart: ") and message in lines[0], r.stderr
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("name", ["../escaped", "../../escaped", "ABSOLUTE", ".", "..", "sub/dir", "a\\b", "a\nb"])
+def test_a_sweep_name_is_one_folder_name_inside_sweeps_checked_before_any_run(tmp_path, capsys, monkeypatch, name):
+    # the default output folder is sweeps/<name>/: `name: ../../etc` wrote outside it
+    work = tmp_path / "a" / "work"
+    work.mkdir(parents=True)
+    (work / "short.yaml").write_text(SHORT)
+    name = str(tmp_path / "abs") if name == "ABSOLUTE" else name
+    (work / "spec.yaml").write_text(f"name: {json.dumps(name)}\nrobots: [{MECANUM}]\nscenarios: [short.yaml]\n")
+    monkeypatch.chdir(work)
+    before = sorted(tmp_path.rglob("*"))
+    refused(capsys, "sweep", "spec.yaml", contains="spec.yaml:1: name: must be a plain file name (no folders, not . "
+                                                   "or .., printable: the sweep writes into sweeps/<name>/), "
+                                                   f"got {name!r}")
+    assert sorted(tmp_path.rglob("*")) == before

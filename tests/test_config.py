@@ -145,3 +145,44 @@ def test_square_o_configuration_mecanum_fails_only_the_rank_test(tmp_path):
 def test_a_missing_file_is_a_one_line_error(tmp_path):
     msg = error_of(tmp_path / "nope.yaml")
     assert msg.startswith(f"{tmp_path}/nope.yaml: cannot read")
+
+
+def test_a_key_written_twice_is_refused_naming_both_lines(tmp_path):
+    # PyYAML keeps the last silently: the gear ratio the engineer read first would not be the one used
+    text = KIWI.replace("gear_ratio: 14.0", "gear_ratio: 14.0\n  gear_ratio: 15.0")
+    assert error_of(write(tmp_path, text)) == (f"{tmp_path}/robot.yaml:10: duplicate key 'gear_ratio' (also line 9): "
+                                               "each key may appear once")
+    wheel = KIWI.replace("radius_m: 0.03, node_id: 1}", "radius_m: 0.03, node_id: 1, node_id: 4}")
+    assert error_of(write(tmp_path, wheel)).startswith(f"{tmp_path}/robot.yaml:12: duplicate key 'node_id' "
+                                                        "(also line 12)")
+
+
+@pytest.mark.parametrize("old, new, expected", [
+    ("mass_kg: 6.0", "mass_kg: true", "robot.yaml:6: chassis.mass_kg: must be a number, got true"),
+    ("mass_kg: 6.0", "mass_kg: '6.0'", "robot.yaml:6: chassis.mass_kg: must be a number, got '6.0'"),
+    ("node_id: 1}", "node_id: true}", "robot.yaml:12: wheels[0].node_id: must be an integer, got true"),
+    ("node_id: 1}", "node_id: \"1\"}", "robot.yaml:12: wheels[0].node_id: must be an integer, got '1'"),
+    ("node_id: 1}", "node_id: 1.5}", "robot.yaml:12: wheels[0].node_id: must be an integer, got 1.5"),
+    ("node_id: 1}", "node_id: 1, inverted: 1}", "robot.yaml:12: wheels[0].inverted: must be true or false, got 1"),
+    ("node_id: 1}", "node_id: 1, inverted: \"yes\"}",
+     "robot.yaml:12: wheels[0].inverted: must be true or false, got 'yes'"),
+    ("position_m: [0.075, 0.129904]", "position_m: [0.075, false]",
+     "robot.yaml:12: wheels[0].position_m[1]: must be a number, got false"),
+    ("step_s: 0.001", "step_s: 0.001\n  load_transfer: 0",
+     "robot.yaml:23: plant.load_transfer: must be true or false, got 0"),
+])
+def test_a_value_of_the_wrong_type_is_refused_not_converted(tmp_path, old, new, expected):
+    assert old in KIWI
+    assert error_of(write(tmp_path, KIWI.replace(old, new, 1))) == f"{tmp_path}/{expected}"
+
+
+def test_what_yaml_writes_for_numbers_lists_and_booleans_still_loads(tmp_path):
+    # an int for a float, a list for a tuple, 1e-4 (a string to YAML 1.1), yes/no (booleans to YAML 1.1)
+    text = (KIWI.replace("mass_kg: 6.0", "mass_kg: 6").replace("step_s: 0.001", "step_s: 5e-4")
+            .replace("node_id: 1}", "node_id: 1, inverted: yes}"))
+    cfg = load_robot(write(tmp_path, text), ["controller.loop_rate_hz=500", "plant.initial_pose=[1, 2, 90]",
+                                             "controller.command_timeout_s=1e-1", "controller.feedforward=false"])
+    assert cfg.chassis.mass_kg == 6.0 and isinstance(cfg.chassis.mass_kg, float)
+    assert cfg.plant.step_s == 5e-4 and cfg.wheels[0].inverted is True and cfg.wheels[0].position_m == (0.075, 0.129904)
+    assert cfg.controller.loop_rate_hz == 500.0 and cfg.plant.initial_pose == (1.0, 2.0, 90.0)
+    assert cfg.controller.command_timeout_s == 0.1 and cfg.controller.feedforward is False

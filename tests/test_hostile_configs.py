@@ -22,6 +22,7 @@ import yaml
 
 import holocart.firmware.config as config
 from holocart.firmware.config import ConfigError, format_loc, load_robot
+from holocart.sim.bench.scenario import load_scenario
 from holocart.sim.cli.main import main
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -34,9 +35,9 @@ KIWI = ROOT / "configs" / "kiwi3.yaml"
 # --- helpers -------------------------------------------------------------------------------------
 
 @functools.lru_cache(maxsize=None)
-def numeric_scalars(text: str) -> tuple[tuple[tuple, yaml.ScalarNode], ...]:
-    """(path, node) of every int or float scalar of a YAML document (walking the loaded data).
-    Cached by text: the hundreds of cases of one shipped file compose it once (read only)."""
+def scalars_tagged(text: str, tags: tuple[str, ...]) -> tuple[tuple[tuple, yaml.ScalarNode], ...]:
+    """(path, node) of every scalar of a YAML document resolved to one of `tags`. Cached by text:
+    the hundreds of cases of one shipped file compose it once (read only)."""
     out = []
 
     def walk(node, path):
@@ -46,11 +47,16 @@ def numeric_scalars(text: str) -> tuple[tuple[tuple, yaml.ScalarNode], ...]:
         elif isinstance(node, yaml.SequenceNode):
             for i, v in enumerate(node.value):
                 walk(v, path + (i,))
-        elif node.tag in ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float"):
+        elif node.tag in tags:
             out.append((path, node))
 
     walk(yaml.compose(text, Loader=yaml.SafeLoader), ())
     return tuple(out)
+
+
+def numeric_scalars(text: str) -> tuple[tuple[tuple, yaml.ScalarNode], ...]:
+    """(path, node) of every int or float scalar of a YAML document."""
+    return scalars_tagged(text, ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float"))
 
 
 def splice(text: str, node: yaml.ScalarNode, value: str) -> str:
@@ -154,6 +160,47 @@ def test_nan_infinity_and_huge_numbers_in_any_scenario_field_are_refused(tmp_pat
     assert_refused(*cli(capsys, "run", MECANUM, "--scenario", bad, "--duration", "0.2", "--out", out),
                    f"{bad}:{line}: {format_loc(loc)}: ")
     assert not out.exists()
+
+
+# --- every field's type ------------------------------------------------------------------------
+
+def bool_scalars(text: str) -> tuple[tuple[tuple, yaml.ScalarNode], ...]:
+    """(path, node) of every boolean scalar of a YAML document."""
+    return scalars_tagged(text, ("tag:yaml.org,2002:bool",))
+
+
+def _type_cases(paths, quoted: bool):
+    """Every number of each file as `true` (and as its own text quoted), every boolean as 1 (and "true")."""
+    for path in paths:
+        text = path.read_text()
+        for scalars, values in ((numeric_scalars, lambda n: ["true"] + [f"'{n.value}'"] * quoted),
+                                (bool_scalars, lambda n: ["1"] + ['"true"'] * quoted)):
+            for loc, node in scalars(text):
+                for value in values(node):
+                    yield pytest.param(path, loc, node.start_mark.line + 1, value,
+                                       id=f"{path.stem}:{format_loc(loc)}={value}")
+
+
+@pytest.mark.parametrize("path, loc, line, value",
+                         list(_type_cases(CONFIGS, False)) + list(_type_cases([MECANUM], True)))
+def test_a_value_of_another_type_in_any_config_field_is_refused_not_converted(tmp_path, capsys, path, loc, line,
+                                                                              value):
+    # pydantic's lax mode read `true` as 1 kg and "1" as node 1, and 1 or "yes" as true
+    bad = tmp_path / path.name
+    node = dict(numeric_scalars(path.read_text()) + bool_scalars(path.read_text()))[loc]
+    bad.write_text(splice(path.read_text(), node, value))
+    msg = assert_refused(*cli(capsys, "check", bad), f"{bad}:{line}: {format_loc(loc)}: must be ")
+    assert msg.endswith(f", got {yaml.safe_load(value)!r}" if value.startswith(("'", '"')) else f", got {value}"), msg
+
+
+@pytest.mark.parametrize("path, loc, line, value", list(_type_cases(SCENARIOS, False)))
+def test_a_value_of_another_type_in_any_scenario_field_is_refused(tmp_path, path, loc, line, value):
+    bad = tmp_path / path.name
+    node = dict(numeric_scalars(path.read_text()) + bool_scalars(path.read_text()))[loc]
+    bad.write_text(splice(path.read_text(), node, value))
+    with pytest.raises(ConfigError) as exc:
+        load_scenario(bad, load_robot(MECANUM))
+    assert str(exc.value).startswith(f"{bad}:{line}: {format_loc(loc)}: must be ") and "\n" not in str(exc.value)
 
 
 def test_a_nan_twist_is_refused_not_sent_as_zero(tmp_path, capsys):
@@ -486,6 +533,10 @@ def test_a_rule_across_fields_broken_by_a_set_names_the_section_line_and_the_set
      ": not UTF-8 text: byte 0xe9"),
     ("deep.yaml", lambda: "name: x\nchassis: " + "[" * 600 + "]" * 600 + "\n", ":2: nested more than 32"),
     ("bomb.yaml", lambda: billion_laughs(9), ":7: the file expands to more than 100000 values"),
+    ("twice.yaml", lambda: MECANUM.read_text().replace("  gear_ratio: 19.0\n",
+                                                       "  gear_ratio: 14.0\n  gear_ratio: 15.0\n"),
+     (f":{MECANUM.read_text().splitlines().index('  gear_ratio: 19.0') + 2}: duplicate key 'gear_ratio' (also line "
+      f"{MECANUM.read_text().splitlines().index('  gear_ratio: 19.0') + 1}): each key may appear once")),
 ])
 @pytest.mark.parametrize("command", ["check", "run"])
 def test_the_console_script_refuses_with_exit_2_and_one_line(tmp_path, name, content, expected, command):

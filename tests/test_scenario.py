@@ -180,3 +180,87 @@ def test_shipped_twists_within_every_limit_do_not_warn():
     sc = Scenario.model_validate({"name": "x", "phases": [{"name": "a", "for_s": 1, "twist": [0.5, 0.3, 1.0]},
                                                           {"name": "b", "for_s": 1, "twist": [9, 9, 9], "stream": False}]})
     assert twist_warnings(sc, robot("mecanum4")) == []
+
+
+# --- what a file may not say twice, and fields an event kind does not take -----------------------
+
+def refused_by_run(tmp_path, capsys, text: str) -> str:
+    """`holocart run` on the scenario `text`: exit 2, one stderr line (returned), no output folder."""
+    path = write(tmp_path, text)
+    assert main(["run", MECANUM, "--scenario", path, "--out", str(tmp_path / "o"), "--no-plot"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and not (tmp_path / "o").exists(), err
+    return err.removeprefix(f"holocart: {path}")
+
+
+def test_a_key_written_twice_in_a_scenario_is_refused(tmp_path, capsys):
+    text = "name: x\nphases:\n  - name: a\n    for_s: 1.0\n    for_s: 2.0\n"
+    assert refused_by_run(tmp_path, capsys, text) == ":5: duplicate key 'for_s' (also line 4): each key may appear once"
+
+
+def test_two_phases_of_one_name_are_refused(tmp_path, capsys):
+    # expectations name a phase, and a sweep's phases.<name>.* columns would keep one of the two
+    text = ("name: x\nphases:\n  - {name: drive, for_s: 0.5, twist: [0.3, 0, 0]}\n  - {name: turn, for_s: 0.5}\n"
+            "  - {name: drive, for_s: 0.5, twist: [0, 0.3, 0]}\n")
+    assert refused_by_run(tmp_path, capsys, text) == ":5: phases[2].name: duplicate phase name 'drive' (also phases[0])"
+
+
+@pytest.mark.parametrize("event, message", [
+    ("{at_s: 0.5, do: estop, wheel: front_left}", "events[0]: `wheel` does not apply to `estop` (it takes at_s)"),
+    ("{at_s: 0.5, do: estop, friction_mu: 0.1, probability: 0.5, frame_id: 5}",
+     "events[0]: `probability`, `friction_mu`, `frame_id` do not apply to `estop` (it takes at_s)"),
+    ("{at_s: 0.5, do: reset, for_s: 0.2}", "events[0]: `for_s` does not apply to `reset` (it takes at_s)"),
+    ("{at_s: 0.5, do: driver_reset, wheel: 0, for_s: 0.2}",
+     "events[0]: `for_s` does not apply to `driver_reset` (it takes at_s, wheel)"),
+    ("{at_s: 0.5, do: drop, delay_s: 0.01}",
+     "events[0]: `delay_s` does not apply to `drop` (it takes at_s, for_s, ids"),
+    ("{at_s: 0.5, do: bus_off, ids: [0x10], for_s: 0.1}",
+     "events[0]: `ids` does not apply to `bus_off` (it takes at_s, for_s)"),
+    ("{at_s: 0.5, do: friction, friction_mu: 0.1, wheel: 0}", "events[0]: `wheel` does not apply to `friction`"),
+    ("{at_s: 0.5, do: encoder_dead, wheel: 0, probability: 0.5}",
+     "events[0]: `probability` does not apply to `encoder_dead`"),
+    ("{at_s: 0.5, do: inject, frame_id: 0x10, data: '00', probability: 0.5}",
+     "events[0]: `probability` does not apply to `inject`"),
+    ("{at_s: 0.5, do: inject, frame_id: 0x10, data: '00', for_s: 0.2}",
+     "events[0]: `for_s:` ends a repeated 'inject': give `period_s:` too"),
+    ("{at_s: 0.5, do: inject, frame_id: 0x10, data: '00', wheels: [0]}",
+     "events[0]: `wheels:` says whose setpoint frames `setpoint_rad_s:` sends"),
+])
+def test_a_field_the_event_kind_does_not_take_is_refused(tmp_path, capsys, event, message):
+    text = f"name: x\nphases:\n  - {{name: a, for_s: 1.0}}\nevents:\n  - {event}\n"
+    assert refused_by_run(tmp_path, capsys, text).startswith(f":5: {message}")
+
+
+def test_every_kind_takes_the_fields_the_readme_gives_it(tmp_path):
+    events = ["{at_s: 0.1, do: drop, ids: [0x10], probability: 0.5, for_s: 0.1}",
+              "{at_s: 0.1, do: delay, frames: [feedback], wheels: [0], delay_s: 0.005, probability: 1.0, for_s: 0.1}",
+              "{at_s: 0.1, do: duplicate, ids: [0x10]}", "{at_s: 0.1, do: corrupt, frames: [setpoint], for_s: 0.1}",
+              "{at_s: 0.1, do: bus_off, for_s: 0.1}", "{at_s: 0.1, do: driver_silent, wheel: 0, for_s: 0.1}",
+              "{at_s: 0.1, do: driver_reset, wheel: rear_left}", "{at_s: 0.1, do: encoder_dead, wheel: 1, for_s: 0.1}",
+              "{at_s: 0.1, do: encoder_noise, wheel: 1}", "{at_s: 0.1, do: encoder_missed, wheel: 1}",
+              "{at_s: 0.1, do: friction, friction_mu: 0.2, for_s: 0.1}", "{at_s: 0.1, do: estop}",
+              "{at_s: 0.2, do: reset}", "{at_s: 0.2, do: enable}", "{at_s: 0.3, do: disable}",
+              "{at_s: 0.1, do: inject, frame_id: 0x10, data: '0102', period_s: 0.01, for_s: 0.1}",
+              "{at_s: 0.1, do: inject, setpoint_rad_s: 5.0, wheels: [0, 1], frames: [setpoint]}"]
+    text = "name: x\nphases:\n  - {name: a, for_s: 1.0}\nevents:\n" + "".join(f"  - {e}\n" for e in events)
+    sc = load_scenario(write(tmp_path, text), robot("mecanum4"))
+    assert [e.do for e in sc.events][:5] == ["drop", "delay", "duplicate", "corrupt", "bus_off"]
+    assert len(sc.events) == 17
+
+
+def test_a_fault_window_running_past_the_end_is_kept_the_run_ends_it(tmp_path):
+    # unlike a time after the end, the fault does act: from at_s to the end of the run (as when
+    # --duration cuts a scenario short, or as an event without for_s that never ends)
+    path = write(tmp_path, "name: x\nphases:\n  - {name: a, for_s: 1.0}\nevents:\n"
+                           "  - {at_s: 0.5, do: drop, for_s: 10}\n")
+    assert load_scenario(path).events[0].for_s == 10
+
+
+@pytest.mark.parametrize("field, message", [
+    ("twist: [0.3, true, 0]", "phases[0].twist[1]: must be a number, got true"),
+    ("for_s: '1.0'", "phases[0].for_s: must be a number, got '1.0'"),
+    ("stream: 0", "phases[0].stream: must be true or false, got 0"),
+])
+def test_a_scenario_value_of_the_wrong_type_is_refused_not_converted(tmp_path, capsys, field, message):
+    phase = "{name: a, for_s: 1.0, " + field + "}" if not field.startswith("for_s") else "{name: a, " + field + "}"
+    assert refused_by_run(tmp_path, capsys, f"name: x\nphases:\n  - {phase}\n") == f":3: {message}"

@@ -22,6 +22,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from sweep_tools import CONFIGS, ROOT, always_raises, counting, kill_once, write_sweep
+from holocart.firmware.config import YamlLoader
 from holocart.sim.cli.main import main
 from holocart.sim.sweep import plan as plan_mod
 from holocart.sim.sweep.engine import DASK_MISSING, DaskEngine, EngineError, LocalEngine, parse_engine
@@ -185,9 +186,10 @@ def test_the_run_id_hashes_file_contents_overrides_seed_and_version(tmp_path, mo
 @example(["a\u2028b", "é"])
 @example("\n")              # a line break: written double-quoted (PyYAML's styles folded it)
 @example({"k": [1, "x\r\ny", None, 2.5]})
+@example(["1e6", "-1.5E-3"])  # numbers to --set's reader (YAML 1.2), strings to PyYAML's emitter: quoted
 def test_an_axis_value_becomes_set_text_that_parses_back_to_it(v):
     text = yaml_text(v)
-    assert yaml.safe_load(text) == v
+    assert yaml.load(text, Loader=YamlLoader) == v      # as --set reads it
     assert not any(c in text for c in "\n\r\x85\u2028\u2029"), repr(text)   # one line
 
 
@@ -209,6 +211,18 @@ BAD_SPECS = [
     ("robots: [{configs}/mecanum4.yaml]\naxes:\n  'plant..mu': [1]\n", 3, "axes.plant..mu", "must be a --set path"),
     ("robots: [{configs}/mecanum4.yaml]\naxes:\n" + "".join(f"  plant.p{i}: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10]\n" for i in range(6)),
      2, "axes", "the grid has 1000000 runs, more than 100000"),
+    ("robots: [{configs}/mecanum4.yaml]\nscenarios: [short.yaml]\nname: ../../escaped\n", 3, "name",
+     ("must be a plain file name (no folders, not . or .., printable: the sweep writes into sweeps/<name>/), "
+      "got '../../escaped'")),
+    ("robots: [{configs}/mecanum4.yaml]\nscenarios: [short.yaml]\nname: /tmp/x\n", 3, "name",
+     "must be a plain file name"),
+    ("robots: [{configs}/mecanum4.yaml]\nscenarios: [short.yaml]\nname: '..'\n", 3, "name", "got '..'"),
+    ("robots: [{configs}/mecanum4.yaml]\nscenarios: [short.yaml]\nname: 'a\\\\b'\n", 3, "name",
+     "must be a plain file name"),
+    ("robots: [{configs}/mecanum4.yaml]\nscenarios: [short.yaml]\nseeds: [true]\n", 3, "seeds[0]",
+     "must be an integer, got true"),
+    ("robots: [{configs}/mecanum4.yaml]\nscenarios: [short.yaml]\naxes:\n  chassis.mass_kg: [12, true]\n", 4,
+     "axes.chassis.mass_kg", "--set chassis.mass_kg=true: chassis.mass_kg: must be a number, got true"),
 ]
 
 
@@ -237,6 +251,13 @@ def test_a_bad_robot_or_scenario_file_names_the_spec_entry_and_the_file_line(tmp
     assert "broken.yaml:3: invalid YAML" in _spec_error(tmp_path, "robots: [broken.yaml]\n", capsys)
     assert "short.yaml:5: events[0].wheel: no wheel 'nose' on kiwi3" in _spec_error(
         tmp_path, "robots: [{configs}/kiwi3.yaml]\nscenarios: [short.yaml]\n", capsys, wheel)
+
+
+def test_a_scenario_with_two_phases_of_one_name_is_refused_not_merged_into_one_column(tmp_path, capsys):
+    twice = "name: s\nphases:\n  - {name: drive, for_s: 0.2}\n  - {name: drive, for_s: 0.2, twist: [0.3, 0, 0]}\n"
+    err = _spec_error(tmp_path, "robots: [{configs}/mecanum4.yaml]\nscenarios: [short.yaml]\n", capsys, twice)
+    assert err == (f"holocart: {tmp_path}/spec.yaml:2: scenarios[0]: {tmp_path}/short.yaml:4: phases[1].name: "
+                   "duplicate phase name 'drive' (also phases[0])\n")
 
 
 def _scenario_with_wheel(wheel: str) -> str:

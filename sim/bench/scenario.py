@@ -15,7 +15,7 @@ from typing import Annotated, Literal, Union
 
 from pydantic import Field, field_validator, model_validator
 
-from holocart.firmware.config import ConfigError, ConfigModel, FieldError, line_map, read_yaml, validate
+from holocart.firmware.config import ConfigError, ConfigModel, FieldError, FromList, line_map, read_yaml, validate
 
 PosFloat = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
@@ -23,6 +23,7 @@ Time = Annotated[float, Field(ge=0.0, le=100_000.0)]           # s from the star
 Span = Annotated[float, Field(gt=0.0, le=100_000.0)]           # s
 Speed = Annotated[float, Field(ge=-100.0, le=100.0)]           # m/s or rad/s of a commanded twist
 Tolerance = Annotated[float, Field(gt=0.0, le=10_000.0)]
+WorldCoord = Annotated[float, Field(ge=-10_000.0, le=10_000.0)]   # m, in the world (arena)
 
 #: times closer than this are the same instant (sums of phase lengths in floating point)
 TIME_EPS_S = 1e-9
@@ -37,7 +38,7 @@ class Phase(ConfigModel):
 
     name: Annotated[str, Field(min_length=1)]
     for_s: Annotated[float, Field(gt=0.0, le=3600.0)]
-    twist: tuple[Speed, Speed, Speed] = (0.0, 0.0, 0.0)
+    twist: Annotated[tuple[Speed, Speed, Speed], FromList] = (0.0, 0.0, 0.0)
     frame: Literal["body", "field"] = "body"
     stream: bool = True
 
@@ -45,6 +46,20 @@ class Phase(ConfigModel):
 WheelRef = Union[int, str]
 #: frames a scenario names by what they carry; the robot's drivers protocol says which ids they are
 FRAME_KINDS = ("setpoint", "feedback", "heartbeat")
+
+_BUS_FAULT = ("for_s", "ids", "frames", "wheels", "probability")
+_ON_A_WHEEL = ("wheel", "for_s")
+#: event kind -> the fields it takes besides at_s and do (what the bench reads for it): `for_s`
+#: only where something ends; bus_off takes a node off the bus whole (no ids, no probability)
+EVENT_FIELDS: dict[str, tuple[str, ...]] = {
+    "drop": _BUS_FAULT, "delay": _BUS_FAULT + ("delay_s",), "duplicate": _BUS_FAULT, "corrupt": _BUS_FAULT,
+    "bus_off": ("for_s",),
+    "driver_silent": _ON_A_WHEEL, "driver_reset": ("wheel",), "encoder_dead": _ON_A_WHEEL,
+    "encoder_noise": _ON_A_WHEEL, "encoder_missed": _ON_A_WHEEL,
+    "friction": ("friction_mu", "for_s"),
+    "estop": (), "reset": (), "enable": (), "disable": (),
+    "inject": ("frame_id", "data", "setpoint_rad_s", "wheels", "frames", "period_s", "for_s"),
+}
 
 
 class Event(ConfigModel):
@@ -114,6 +129,22 @@ class Event(ConfigModel):
             raise ValueError("`period_s:` is for 'inject' only")
         return self
 
+    @model_validator(mode="after")
+    def _fields_of_kind(self) -> "Event":
+        """A field the kind does not read would be ignored silently: refuse it."""
+        takes = EVENT_FIELDS[self.do]
+        stray = [f for f in type(self).model_fields if f in self.model_fields_set and f not in ("at_s", "do", *takes)]
+        if stray:
+            names = ", ".join(f"`{f}`" for f in stray)
+            raise ValueError(f"{names} {'does' if len(stray) == 1 else 'do'} not apply to `{self.do}` (it takes "
+                             + ", ".join(("at_s",) + takes) + ")")
+        if self.do == "inject" and self.for_s is not None and self.period_s is None:
+            raise ValueError("`for_s:` ends a repeated 'inject': give `period_s:` too (without it, one frame)")
+        if self.do == "inject" and self.wheels is not None and self.setpoint_rad_s is None:
+            raise ValueError("`wheels:` says whose setpoint frames `setpoint_rad_s:` sends: `frame_id:` sends "
+                             "one frame")
+        return self
+
 
 class Expectation(ConfigModel):
     """A check at `at_s` (default: the end of the run). Give exactly one kind of check.
@@ -131,8 +162,7 @@ class Expectation(ConfigModel):
 
     name: str | None = None
     at_s: Time | None = None
-    pose: tuple[Annotated[float, Field(ge=-10_000.0, le=10_000.0)], Annotated[float, Field(ge=-10_000.0, le=10_000.0)],
-                Annotated[float, Field(ge=-360.0, le=360.0)]] | None = None
+    pose: Annotated[tuple[WorldCoord, WorldCoord, Annotated[float, Field(ge=-360.0, le=360.0)]], FromList] | None = None
     tolerance_m: Tolerance = 0.05
     tolerance_deg: Annotated[float, Field(gt=0.0, le=360.0)] = 5.0
     controller_state: Literal["INACTIVE", "ACTIVE", "FAULT"] | None = None
@@ -178,6 +208,11 @@ class Scenario(ConfigModel):
     @model_validator(mode="after")
     def _refs(self) -> "Scenario":
         names = [p.name for p in self.phases]
+        first: dict[str, int] = {}
+        for i, n in enumerate(names):   # expectations and a sweep's columns name a phase by its name
+            if n in first:
+                raise FieldError(("phases", i, "name"), f"duplicate phase name '{n}' (also phases[{first[n]}])")
+            first[n] = i
         for i, e in enumerate(self.expect):
             if e.phase is not None and e.phase not in names:
                 raise FieldError(("expect", i, "phase"),
@@ -336,6 +371,18 @@ def event_slots(ev: Event, robot) -> list[int]:
         if k not in out:
             out.append(k)
     return out
+
+
+def fault_ids(ev: Event, robot) -> set[int] | None:
+    """The ids a bus fault acts on: `ids`, and the ids the robot's drivers protocol gives the
+    `frames` of `wheels` (None: every id). The bench injects by it, the report draws by it."""
+    from holocart.firmware.profiles import driver_client
+
+    if not ev.ids and not ev.frames:
+        return None
+    client = driver_client(robot)
+    return set(ev.ids or ()) | {i for what in ev.frames or () for s in event_slots(ev, robot)
+                                for i in client.frame_ids(robot, what, s)}
 
 
 def twist_warnings(sc: Scenario, robot, source: str = "", text: str = "") -> list[str]:

@@ -27,6 +27,7 @@ import yaml
 from holocart.firmware.config import (
     ConfigError,
     RobotConfig,
+    YamlLoader,
     _check_budget,
     format_loc,
     parse_overrides,
@@ -56,19 +57,20 @@ def holocart_version() -> str:
 
 
 def yaml_text(v: Any) -> str:
-    """`v` as the YAML text of a `--set PATH=VALUE`, on one line: what PyYAML's own emitter writes
-    (so it parses back to `v`: 1e-05 keeps its '.0', '12' stays a string, odd characters are
-    escaped). Non-ASCII characters stay as they are unless YAML would read one back as something
-    else (NEL, U+0085, and the line and paragraph separators are line breaks to a YAML reader). A
-    string with a line break in it is written double-quoted, its breaks escaped (the emitter's
-    plain and single-quoted styles fold them onto more lines)."""
+    """`v` as the YAML text of a `--set PATH=VALUE`, on one line: what PyYAML's own emitter writes,
+    so that --set (YamlLoader) parses it back to `v`: 1e-05 keeps its '.0', '12' and '1e6' stay
+    strings, odd characters are escaped. Non-ASCII characters stay as they are unless YAML would
+    read one back as something else (NEL, U+0085, and the line and paragraph separators are line
+    breaks to a YAML reader). A string with a line break in it is written double-quoted, its
+    breaks escaped (the emitter's plain and single-quoted styles fold them onto more lines)."""
     for readable, style in ((True, None), (False, None), (False, '"')):
         text = yaml.safe_dump(v, default_flow_style=True, width=float("inf"), allow_unicode=readable,
                               default_style=style)
         if text.endswith("\n...\n"):
             text = text[:-4]
         text = text.rstrip("\n")
-        if style or (yaml.safe_load(text) == v and not any(c in text for c in "\n\r\x85\u2028\u2029")):
+        breaks = any(c in text for c in "\n\r\x85\u2028\u2029")
+        if style or (yaml.load(text, Loader=YamlLoader) == v and not breaks):
             break
     return text
 

@@ -11,15 +11,13 @@ from __future__ import annotations
 
 import math
 import re
-from pathlib import Path
+from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Annotated, Any, Literal
 
-import yaml
 from pydantic import ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from holocart.firmware.config import (
     MAX_SET_DEPTH,
-    ConfigError,
     ConfigModel,
     FieldError,
     _describe,
@@ -212,6 +210,16 @@ class SweepSpec(ConfigModel):
     duration_s: Annotated[float, Field(gt=0.0, le=100_000.0)] | None = None
     figure: Annotated[str, Field(min_length=1)] = DEFAULT_FIGURE
 
+    @field_validator("name")
+    @classmethod
+    def _file_name(cls, v: str | None) -> str | None:
+        """The name is the folder the sweep writes (sweeps/<name>/): one plain name, on any system."""
+        if v is not None and (v in (".", "..") or not v.isprintable()
+                              or any(P(v).name != v for P in (PurePosixPath, PureWindowsPath))):
+            raise ValueError(f"must be a plain file name (no folders, not . or .., printable: the sweep writes "
+                             f"into sweeps/<name>/), got {v!r}")
+        return v
+
     @field_validator("seeds", mode="wrap")
     @classmethod
     def _seed_forms(cls, v: Any, handler) -> Any:
@@ -296,34 +304,7 @@ class SweepSpec(ConfigModel):
         return list(self.seeds)
 
 
-def _duplicate_key(text: str, source: str) -> None:
-    """PyYAML keeps the last of two equal keys silently; in a spec that would lose an axis."""
-    try:
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
-    except yaml.YAMLError:  # read_yaml has reported it already
-        return
-    todo = [root] if root is not None else []
-    seen_nodes: set[int] = set()
-    while todo:
-        node = todo.pop()
-        if id(node) in seen_nodes:
-            continue
-        seen_nodes.add(id(node))
-        if isinstance(node, yaml.MappingNode):
-            keys: dict[str, int] = {}
-            for k, v in node.value:
-                if isinstance(k, yaml.ScalarNode):
-                    if k.value in keys:
-                        raise ConfigError(f"{source}:{k.start_mark.line + 1}: duplicate key '{k.value}' (also "
-                                          f"line {keys[k.value]}): each key may appear once")
-                    keys[k.value] = k.start_mark.line + 1
-                todo.append(v)
-        elif isinstance(node, yaml.SequenceNode):
-            todo.extend(node.value)
-
-
 def read_spec(path: str | Path) -> tuple[SweepSpec, str]:
     """Read and validate a SPEC file: (spec, its text), or ConfigError in one line."""
-    data, text = read_yaml(path)
-    _duplicate_key(text, str(path))
+    data, text = read_yaml(path)   # (which refuses a key written twice: an axis would be lost)
     return validate(SweepSpec, data, str(path), text), text
