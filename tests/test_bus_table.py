@@ -57,10 +57,12 @@ def test_filter_layout_and_missing_dbc(capsys, tmp_path):
     out = capsys.readouterr().out
     assert "DriverFeedback_3" in out and "DriverFeedback_2" not in out
     assert "ddddcccc" in out  # byte 6: state (bits 52..55) above current's top bits
-    assert main(["dbc", "-m", "Nope*"]) == 1
-    assert main(["dbc", "--dbc", str(tmp_path / "missing.dbc")]) == 2
+    from holocart.sim.cli.main import main as cli     # bad input: one line, exit 2
+
+    assert cli(["dbc", "-m", "Nope*"]) == 2            # (a pattern matching nothing)
+    assert cli(["dbc", "--dbc", str(tmp_path / "missing.dbc")]) == 2
     err = capsys.readouterr().err
-    assert "missing.dbc" in err and err.count("\n") == 2  # one line each
+    assert "Nope*" in err and "missing.dbc" in err and err.count("\n") == 2  # one line each
 
 
 def test_layout_bits_cover_signals_exactly():

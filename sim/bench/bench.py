@@ -32,7 +32,7 @@ from holocart.firmware.runtime.realtime import RealtimeOptions, policy
 from holocart.firmware.runtime.scheduler import Scheduler
 from holocart.sim.bench.host import ScenarioHost
 from holocart.firmware.profiles import driver_client
-from holocart.sim.bench.scenario import Scenario, event_slots, wheel_slot
+from holocart.sim.bench.scenario import Scenario, event_slots, fault_ids, wheel_slot
 from holocart.sim.plant.plant import Plant
 
 log = logging.getLogger(__name__)
@@ -323,16 +323,8 @@ class Bench:
                     self._streams.append([now + ev.period_s, ev.period_s, end, msg])
 
     def _event_ids(self, ev) -> set[int] | None:
-        """The ids a bus fault acts on: `ids`, and the robot's ids of `frames` of `wheels`
-        (None: every id)."""
-        if not ev.ids and not ev.frames:
-            return None
-        ids = set(ev.ids or ())
-        client = driver_client(self.cfg)
-        for what in ev.frames or ():
-            for slot in event_slots(ev, self.cfg):
-                ids.update(client.frame_ids(self.cfg, what, slot))
-        return ids
+        """The ids a bus fault acts on (scenario.fault_ids)."""
+        return fault_ids(ev, self.cfg)
 
     def _inject(self, msg: can.Message) -> None:
         assert self.rogue is not None   # (made when the scenario has inject events)

@@ -36,25 +36,13 @@ def event_label(ev, wheel_names: list[str], slot: int | None) -> str:
     return d
 
 
-def fault_ids(ev, cfg) -> set[int] | None:
-    """The ids a bus fault acts on, as the bench resolves them (Bench._event_ids): `ids`, and the
-    ids the robot's drivers protocol gives the `frames` of `wheels` (None: every id)."""
-    from holocart.firmware.profiles import driver_client
-    from holocart.sim.bench.scenario import event_slots
-
-    if not ev.ids and not ev.frames:
-        return None
-    client = driver_client(cfg)
-    return set(ev.ids or ()) | {i for what in ev.frames or () for s in event_slots(ev, cfg)
-                                for i in client.frame_ids(cfg, what, s)}
-
-
 def events_for_report(scenario, cfg, slots: list | None) -> list[dict]:
     """The scenario's events as the report draws them: time, end (or None), kind, label, wheel,
     and `mute`: the slots whose feedback the event stops (a silent driver; every feedback frame
     of a wheel, in the robot's drivers protocol, dropped), for which the controller only holds
     the last value."""
     from holocart.firmware.profiles import driver_client
+    from holocart.sim.bench.scenario import fault_ids
 
     names = [w.name for w in cfg.wheels]
     slots = slots or [None] * len(scenario.events)
