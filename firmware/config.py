@@ -985,6 +985,12 @@ def _compose(text: str, source: str) -> tuple[Any, Any]:
     return data, node
 
 
+def set_value(raw: str) -> Any:
+    """The value of a `--set PATH=VALUE` as --set reads it (the loader and checks of every file);
+    ConfigError for text that is not one valid YAML value."""
+    return _compose(raw, "")[0]
+
+
 def _lines_of(root) -> dict[tuple, int]:
     """YAML path -> 1-based line, for keys and sequence items. A node reached again through an
     alias is not walked again: the map grows with the file, not with what aliases expand to."""
@@ -1207,7 +1213,7 @@ def parse_overrides(data: dict, overrides: list[str] | tuple[str, ...], source: 
         if len(parts) > MAX_SET_DEPTH:
             raise ConfigError(f"{source}: --set {item}: path deeper than {MAX_SET_DEPTH} names")
         try:
-            value, _ = _compose(raw, "")
+            value = set_value(raw)
         except ConfigError as exc:
             reason = str(exc).split(": ", 1)[-1].removeprefix("invalid YAML: ")
             raise ConfigError(f"{source}: --set {item}: the value is not valid YAML: {reason}") from None

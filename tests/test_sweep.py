@@ -22,7 +22,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from sweep_tools import CONFIGS, ROOT, always_raises, counting, kill_once, write_sweep
-from holocart.firmware.config import YamlLoader
+from holocart.firmware.config import set_value
 from holocart.sim.cli.main import main
 from holocart.sim.sweep import plan as plan_mod
 from holocart.sim.sweep.engine import DASK_MISSING, DaskEngine, EngineError, LocalEngine, parse_engine
@@ -189,7 +189,7 @@ def test_the_run_id_hashes_file_contents_overrides_seed_and_version(tmp_path, mo
 @example(["1e6", "-1.5E-3"])  # numbers to --set's reader (YAML 1.2), strings to PyYAML's emitter: quoted
 def test_an_axis_value_becomes_set_text_that_parses_back_to_it(v):
     text = yaml_text(v)
-    assert yaml.load(text, Loader=YamlLoader) == v      # as --set reads it
+    assert set_value(text) == v                         # as --set reads it
     assert not any(c in text for c in "\n\r\x85\u2028\u2029"), repr(text)   # one line
 
 

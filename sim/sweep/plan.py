@@ -27,11 +27,11 @@ import yaml
 from holocart.firmware.config import (
     ConfigError,
     RobotConfig,
-    YamlLoader,
     _check_budget,
     format_loc,
     parse_overrides,
     read_yaml,
+    set_value,
     validate,
     where_is,
 )
@@ -58,7 +58,7 @@ def holocart_version() -> str:
 
 def yaml_text(v: Any) -> str:
     """`v` as the YAML text of a `--set PATH=VALUE`, on one line: what PyYAML's own emitter writes,
-    so that --set (YamlLoader) parses it back to `v`: 1e-05 keeps its '.0', '12' and '1e6' stay
+    so that --set (set_value) parses it back to `v`: 1e-05 keeps its '.0', '12' and '1e6' stay
     strings, odd characters are escaped. Non-ASCII characters stay as they are unless YAML would
     read one back as something else (NEL, U+0085, and the line and paragraph separators are line
     breaks to a YAML reader). A string with a line break in it is written double-quoted, its
@@ -70,9 +70,16 @@ def yaml_text(v: Any) -> str:
             text = text[:-4]
         text = text.rstrip("\n")
         breaks = any(c in text for c in "\n\r\x85\u2028\u2029")
-        if style or (yaml.load(text, Loader=YamlLoader) == v and not breaks):
+        if style or (not breaks and _reads_back(text, v)):
             break
     return text
+
+
+def _reads_back(text: str, v) -> bool:
+    try:
+        return set_value(text) == v
+    except ConfigError:
+        return False
 
 
 def shown_path(p: Path) -> str:
