@@ -147,6 +147,34 @@ class ChassisConfig(ConfigModel):
     yaw_inertia_kgm2: Annotated[float, Field(ge=1e-4, le=100_000.0)] | None = None
     footprint_m: list[Point] | None = Field(default=None, min_length=3, max_length=1000)
 
+    @field_validator("footprint_m")
+    @classmethod
+    def _convex(cls, fp: list | None) -> list | None:
+        """The plant collides the chassis as a convex polygon (pymunk takes the hull of any other):
+        a concave, self-intersecting or flat footprint would silently be another shape."""
+        if fp is not None and not convex_polygon(fp):
+            raise ValueError("must be a convex polygon, its corners in order around it (the chassis "
+                             "collides as one); got a concave, self-intersecting or flat one")
+        return fp
+
+
+def convex_polygon(points) -> bool:
+    """Corners in order around a convex polygon of non-zero area: every turn the same way, and
+    once around in all (a star turns the same way but twice around)."""
+    sign = 0
+    turn = 0.0
+    for i in range(len(points)):
+        (ax, ay), (bx, by), (cx, cy) = points[i - 2], points[i - 1], points[i]
+        ux, uy, vx, vy = bx - ax, by - ay, cx - bx, cy - by
+        cross = ux * vy - uy * vx
+        if cross:
+            s = 1 if cross > 0 else -1
+            if sign and s != sign:
+                return False
+            sign = s
+        turn += math.atan2(cross, ux * vx + uy * vy)
+    return sign != 0 and abs(abs(turn) - 2.0 * math.pi) < 1e-6
+
 
 MAX_ROLLER_ANGLE_DEG = 85.0
 MAX_CONDITION = 1e4   # of the Jacobian: beyond, a twist needs wheel speeds 10^4 x those of another
@@ -583,7 +611,8 @@ class RobotConfig(ConfigModel):
             check_cia402_nodes(self.wheels, self.drivers.cia402)
             eds = self.drivers.cia402.eds_path()
             if not eds.is_file():
-                raise FieldError(("drivers", "cia402", "eds"), f"no such EDS file: {eds}")
+                why = f"{eds} is a directory, not an EDS file" if eds.is_dir() else f"no such EDS file: {eds}"
+                raise FieldError(("drivers", "cia402", "eds"), why)
         else:
             for i, w in enumerate(self.wheels):
                 if w.channel != 1:
@@ -611,6 +640,18 @@ class RobotConfig(ConfigModel):
     def _dji(self) -> "RobotConfig":
         if self.drivers.protocol == "dji":
             check_dji(self)
+        return self
+
+    @model_validator(mode="after")
+    def _start_inside(self) -> "RobotConfig":
+        """The robot starts inside the arena's walls (outside them it could never reach the floor
+        its scenario is about)."""
+        size = self.plant.arena.size_m
+        x, y, _ = self.plant.initial_pose
+        if size is not None and (abs(x) >= size[0] / 2.0 or abs(y) >= size[1] / 2.0):
+            raise FieldError(("plant", "initial_pose"),
+                             f"({x:g}, {y:g}) m is outside the arena's walls (plant.arena.size_m "
+                             f"{size[0]:g} x {size[1]:g} m around the origin)")
         return self
 
     @model_validator(mode="after")

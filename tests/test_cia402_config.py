@@ -21,6 +21,7 @@ DUAL = "configs/mecanum4_zlac.yaml"
     ("wheels.1.channel=2", "wheels[1].channel", "the drives have 1 channel(s) per node"),
     ("wheels.1.node_id=127", "wheels[1].node_id", "node id 127 is the master's"),
     ("drivers.cia402.eds=nowhere/drive.eds", "drivers.cia402.eds", "no such EDS file: nowhere/drive.eds"),
+    ("drivers.cia402.eds=configs/eds", "drivers.cia402.eds", "configs/eds is a directory, not an EDS file"),
     ("drivers.cia402.mode=profile_position", "drivers.cia402.mode", "must be one of"),
     ("drivers.cia402.heartbeat_consumer_ms=50", "drivers.cia402.heartbeat_consumer_ms",
      "must be longer than master_heartbeat_ms 100"),

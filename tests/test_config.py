@@ -13,6 +13,7 @@ from holocart.firmware.config import ConfigError, load_robot
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 SHIPPED = sorted(CONFIGS.glob("*.yaml"))
 KIWI = (CONFIGS / "kiwi3.yaml").read_text()
+KIWI_FOOTPRINT = "footprint_m: [[0.18, 0.0], [-0.09, 0.156], [-0.09, -0.156]]"
 
 TRIANGLE = """\
 name: t
@@ -186,3 +187,43 @@ def test_what_yaml_writes_for_numbers_lists_and_booleans_still_loads(tmp_path):
     assert cfg.plant.step_s == 5e-4 and cfg.wheels[0].inverted is True and cfg.wheels[0].position_m == (0.075, 0.129904)
     assert cfg.controller.loop_rate_hz == 500.0 and cfg.plant.initial_pose == (1.0, 2.0, 90.0)
     assert cfg.controller.command_timeout_s == 0.1 and cfg.controller.feedforward is False
+
+
+@pytest.mark.parametrize("footprint", [
+    "[[0.3, 0.3], [-0.3, 0.3], [0.0, 0.0], [-0.3, -0.3], [0.3, -0.3]]",     # concave (a notch)
+    "[[0.3, 0.3], [-0.3, -0.3], [-0.3, 0.3], [0.3, -0.3]]",                   # self-intersecting (a bow tie)
+    "[[0.0, 0.0], [0.1, 0.0], [0.2, 0.0]]",                                   # flat
+    "[[0.3, 0.0], [-0.24, 0.18], [0.09, -0.29], [0.09, 0.29], [-0.24, -0.18]]",  # a star: twice around
+])
+def test_a_footprint_that_is_not_one_convex_polygon_is_refused(tmp_path, footprint):
+    # pymunk collides the hull of any polygon: another shape than the one written, silently
+    text = KIWI.replace(KIWI_FOOTPRINT, f"footprint_m: {footprint}")
+    assert KIWI_FOOTPRINT not in text
+    assert error_of(write(tmp_path, text)).startswith(f"{tmp_path}/robot.yaml:")
+    assert "chassis.footprint_m: must be a convex polygon" in error_of(write(tmp_path, text))
+
+
+@pytest.mark.parametrize("footprint", ["[[0.2, 0.2], [-0.2, 0.2], [-0.2, -0.2], [0.2, -0.2]]",
+                                       "[[0.2, 0.2], [0.2, -0.2], [-0.2, -0.2], [-0.2, 0.2]]",
+                                       "[[0.2, 0.0], [0.1, 0.17], [-0.1, 0.17], [-0.2, 0.0], [-0.1, -0.17]]"])
+def test_a_convex_footprint_in_either_direction_loads(tmp_path, footprint):
+    text = KIWI.replace(KIWI_FOOTPRINT, f"footprint_m: {footprint}")
+    assert len(load_robot(write(tmp_path, text)).chassis.footprint_m) >= 4
+
+
+def test_the_robot_starts_inside_the_arena_walls(tmp_path):
+    cfg = load_robot(CONFIGS / "mecanum4.yaml")
+    w, h = cfg.plant.arena.size_m
+    msg = error_of_set(CONFIGS / "mecanum4.yaml", f"plant.initial_pose=[{w / 2 + 1}, 0, 0]")
+    assert msg.endswith(f"plant.initial_pose: ({w / 2 + 1:g}, 0) m is outside the arena's walls "
+                        f"(plant.arena.size_m {w:g} x {h:g} m around the origin)")
+    assert "outside" in error_of_set(CONFIGS / "mecanum4.yaml", f"plant.initial_pose=[0, {-h / 2}, 0]")
+    assert load_robot(CONFIGS / "mecanum4.yaml", [f"plant.initial_pose=[{w / 2 - 0.5}, 0, 90]"])
+    assert load_robot(CONFIGS / "mecanum4.yaml", ["plant.arena.size_m=null", "plant.initial_pose=[100, 0, 0]"])
+
+
+def error_of_set(path: Path, override: str) -> str:
+    with pytest.raises(ConfigError) as exc:
+        load_robot(path, [override])
+    assert "\n" not in str(exc.value)
+    return str(exc.value)

@@ -264,3 +264,31 @@ def test_a_fault_window_running_past_the_end_is_kept_the_run_ends_it(tmp_path):
 def test_a_scenario_value_of_the_wrong_type_is_refused_not_converted(tmp_path, capsys, field, message):
     phase = "{name: a, for_s: 1.0, " + field + "}" if not field.startswith("for_s") else "{name: a, " + field + "}"
     assert refused_by_run(tmp_path, capsys, f"name: x\nphases:\n  - {phase}\n") == f":3: {message}"
+
+
+@pytest.mark.parametrize("expect, message", [
+    ("{controller_state: FAULT, tolerance_m: 0.1}",
+     "expect[0]: `tolerance_m` does not apply to `controller_state` (it takes name, at_s)"),
+    ("{max_odometry_error_m: 0.1, phase: a}", "expect[0]: `phase` does not apply to `max_odometry_error_m`"),
+    ("{pose: [0, 0, 0], settle_s: 0.2, after: 0}",
+     "expect[0]: `after`, `settle_s` do not apply to `pose` (it takes name, at_s, tolerance_m, tolerance_deg)"),
+    ("{max_twist_error: 0.1, stop_tolerance_rad_s: 0.2}",
+     "expect[0]: `stop_tolerance_rad_s` does not apply to `max_twist_error` (it takes name, at_s, phase, settle_s)"),
+])
+def test_a_field_the_expectation_kind_does_not_read_is_refused(tmp_path, capsys, expect, message):
+    text = f"name: x\nphases:\n  - {{name: a, for_s: 1.0}}\nexpect:\n  - {expect}\n"
+    assert refused_by_run(tmp_path, capsys, text).startswith(f":5: {message}")
+
+
+def test_each_expectation_kind_takes_its_own_fields():
+    sc = Scenario.model_validate({"name": "x", "phases": [{"name": "a", "for_s": 1.0}],
+                                  "events": [{"at_s": 0.5, "do": "estop"}],
+                                  "expect": [{"name": "p", "at_s": 1.0, "pose": [0, 0, 0], "tolerance_m": 0.1,
+                                              "tolerance_deg": 2},
+                                             {"controller_state": "ACTIVE", "at_s": 0.4},
+                                             {"wheels_stopped_within_ms": 300, "after": 0, "wheels": "all",
+                                              "stop_tolerance_rad_s": 0.1},
+                                             {"max_twist_error": 0.1, "phase": "a", "settle_s": 0.2},
+                                             {"max_odometry_error_m": 0.05}]})
+    assert [e.kind for e in sc.expect] == ["pose", "controller_state", "wheels_stopped_within_ms",
+                                           "max_twist_error", "max_odometry_error_m"]

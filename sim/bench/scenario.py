@@ -146,6 +146,14 @@ class Event(ConfigModel):
         return self
 
 
+#: expectation kind -> the fields its check reads besides name and at_s
+EXPECT_FIELDS: dict[str, tuple[str, ...]] = {
+    "pose": ("tolerance_m", "tolerance_deg"), "controller_state": (),
+    "wheels_stopped_within_ms": ("after", "wheels", "stop_tolerance_rad_s"),
+    "max_twist_error": ("phase", "settle_s"), "max_odometry_error_m": (),
+}
+
+
 class Expectation(ConfigModel):
     """A check at `at_s` (default: the end of the run). Give exactly one kind of check.
 
@@ -184,6 +192,13 @@ class Expectation(ConfigModel):
                              f"max_twist_error, max_odometry_error_m (got {', '.join(kinds) or 'none'})")
         if self.wheels_stopped_within_ms is not None and self.after is None:
             raise ValueError("wheels_stopped_within_ms needs `after:` (the index of an event)")
+        takes = EXPECT_FIELDS[kinds[0]]
+        stray = [f for f in type(self).model_fields
+                 if f in self.model_fields_set and f not in ("name", "at_s", kinds[0], *takes)]
+        if stray:   # a field the check does not read would be ignored silently
+            names = ", ".join(f"`{f}`" for f in stray)
+            raise ValueError(f"{names} {'does' if len(stray) == 1 else 'do'} not apply to `{kinds[0]}` (it takes "
+                             + ", ".join(("name", "at_s") + takes) + ")")
         return self
 
     @property
